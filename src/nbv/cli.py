@@ -1,0 +1,278 @@
+"""The ``nbv`` command: one thin command per stage.
+
+Each command parses its arguments, loads and validates the config (before any work), calls one
+library function and prints where the results went. Errors the user can fix are printed as one
+line on stderr with exit code 2, without a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+from nbv.errors import NbvError
+
+Handler = Callable[[argparse.Namespace], int | None]
+
+
+def _config_args(p: argparse.ArgumentParser, default: str | None = "quick") -> None:
+    p.add_argument("--config", default=None, help=f"preset name or YAML file (default: {default})")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override one config value, e.g. --set scene.camera.size_px=96 (repeatable)",
+    )
+
+
+def _load(args: argparse.Namespace, default: str = "quick"):  # type: ignore[no-untyped-def]
+    from nbv.config import load_config
+
+    return load_config(args.config or default, args.overrides)
+
+
+# ----------------------------------------------------------------------------- config
+def cmd_config_show(args: argparse.Namespace) -> None:
+    import yaml
+
+    from nbv.config import to_dict
+
+    print(yaml.safe_dump(to_dict(_load(args)), sort_keys=False), end="")
+
+
+def cmd_config_keys(args: argparse.Namespace) -> None:
+    from nbv.config import describe, preset_names
+
+    print("\n".join(describe()))
+    print(f"# presets: {', '.join(preset_names())}")
+
+
+# ----------------------------------------------------------------------------- objects
+def cmd_objects_export(args: argparse.Namespace) -> None:
+    from nbv.objects import export_object_set, make_object_set
+
+    cfg = _load(args)
+    objects = make_object_set(
+        args.set, frame=cfg.scene.objects.frame, mesh_scale=cfg.scene.objects.mesh_scale
+    )
+    paths = export_object_set(objects, Path(args.out))
+    print(f"wrote {len(paths)} STL files (metres) to {args.out}")
+
+
+# ----------------------------------------------------------------------------- scene
+def _scene_config(args: argparse.Namespace):  # type: ignore[no-untyped-def]
+    from nbv.config import load_config
+
+    overrides = list(args.overrides)
+    if getattr(args, "size", None):
+        overrides.append(f"scene.camera.size_px={args.size}")
+    if getattr(args, "mode", None):
+        overrides.append(f"scene.mode={args.mode}")
+    return load_config(args.config or "quick", overrides)
+
+
+def cmd_scene_render(args: argparse.Namespace) -> None:
+    import numpy as np
+
+    from nbv.imageio import save_png
+    from nbv.sim.scene import Scene
+    from nbv.sim.sheet import resolve_object, view_record
+
+    cfg = _scene_config(args)
+    if (args.pose is None) == (args.random is None):
+        raise NbvError("scene render: give exactly one of --pose X Y Z QX QY QZ QW or --random N")
+    out = Path(args.out)
+    if out.suffix.lower() != ".png":
+        raise NbvError(f"--out: invalid value {args.out!r} (allowed: a .png file name)")
+    with Scene(cfg.scene) as scene:
+        scene.set_object(resolve_object(scene.object_set.names, args.object))
+        if args.pose is not None:
+            poses = np.array([args.pose], dtype=np.float64)
+        else:
+            poses = scene.sample_poses(np.random.default_rng(args.seed), args.random)
+        for i, pose in enumerate(poses):
+            view = scene.view(pose, warm_start=False)
+            path = out if len(poses) == 1 else out.with_name(f"{out.stem}_{i:03d}{out.suffix}")
+            save_png(path, view.image)
+            if args.info:
+                print(json.dumps({"file": str(path), **view_record(view)}))
+    if not args.info:
+        print(f"wrote {len(poses)} image(s) to {out.parent or '.'}", file=sys.stderr)
+
+
+def cmd_scene_grid(args: argparse.Namespace) -> None:
+    from nbv.sim.sheet import contact_sheet
+
+    cfg = _load(args)
+    path = contact_sheet(
+        cfg.scene, Path(args.out), n_poses=args.poses, seed=args.seed, size_px=args.size
+    )
+    print(f"wrote the contact sheet to {path}")
+
+
+# ----------------------------------------------------------------------------- pipeline stages
+def _run(args: argparse.Namespace):  # type: ignore[no-untyped-def]
+    from nbv.run import open_run
+
+    return open_run(args.run, args.config, args.overrides)
+
+
+def cmd_dataset_generate(args: argparse.Namespace) -> None:
+    from nbv.study import generate_dataset
+
+    run, cfg = _run(args)
+    m = generate_dataset(cfg, run)
+    r = m["resampled"]
+    print(
+        f"image sets {', '.join(m['sets'])}: {m['poses']} poses x {len(m['class_names'])} classes at "
+        f"{m['size_px']} px in {run / 'images'} (resampled: {r['unreachable']} unreachable, "
+        f"{r['out_of_view']} out of view, {r['occluded']} occluded)"
+    )
+
+
+def cmd_dataset_export_png(args: argparse.Namespace) -> None:
+    from nbv.data.generate import export_png
+
+    run, cfg = _run(args)
+    n = export_png(run, cfg, Path(args.out), tuple(args.sets) if args.sets else None)
+    print(f"wrote {n} PNG files to {args.out} (<set>/<split>/<class>/*.png)")
+
+
+def cmd_classifier_train(args: argparse.Namespace) -> None:
+    from nbv.study import MODEL_LABELS, classifier_dir, train_model
+
+    run, cfg = _run(args)
+    for model in args.model:
+        res = train_model(cfg, run, model)
+        print(
+            f"{MODEL_LABELS[model]}: best validation accuracy {100 * res.best_val_accuracy:.2f} % "
+            f"(epoch {res.best_epoch}) -> {classifier_dir(run, model) / 'best.pt'}"
+        )
+
+
+def cmd_classifier_evaluate(args: argparse.Namespace) -> None:
+    from nbv.study import evaluate_classifiers
+
+    run, cfg = _run(args)
+    evaluate_classifiers(cfg, run)
+    print((run / "classifiers" / "accuracy.md").read_text(), end="")
+    print(f"tables, confusion matrices and UMAP figures in {run / 'classifiers'}")
+
+
+# ----------------------------------------------------------------------------- parser
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="nbv", description=__doc__.splitlines()[0] if __doc__ else None
+    )
+    parser.add_argument("--version", action="store_true", help="print the version and exit")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    def group(name: str, help: str) -> argparse._SubParsersAction:
+        g = sub.add_parser(name, help=help)
+        return g.add_subparsers(dest="subcommand", metavar="SUBCOMMAND", required=True)
+
+    def command(
+        parent: argparse._SubParsersAction, name: str, fn: Handler, help: str
+    ) -> argparse.ArgumentParser:
+        p = parent.add_parser(name, help=help, description=help)
+        p.set_defaults(handler=fn)
+        return p
+
+    g = group("config", "show configurations and their keys")
+    p = command(g, "show", cmd_config_show, "print the resolved config as YAML")
+    _config_args(p)
+    p = command(g, "keys", cmd_config_keys, "list every config key with its default and meaning")
+
+    g = group("objects", "the TEOS L1 object sets")
+    p = command(g, "export", cmd_objects_export, "write one binary STL (metres) per class")
+    p.add_argument(
+        "--set",
+        dest="set",
+        default="objects",
+        help="objects | distractors | complete | a mesh folder",
+    )
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--config", default=None, help="preset name or YAML file")
+    p.set_defaults(overrides=[])
+
+    g = group("scene", "render the scene")
+    p = command(
+        g,
+        "render",
+        cmd_scene_render,
+        "render the object (held by the arm or alone) at given or random poses",
+    )
+    p.add_argument("--mode", choices=["robot", "objects"], default=None)
+    p.add_argument("--object", default="0", help="class name (Object_03) or index")
+    p.add_argument("--pose", type=float, nargs=7, metavar=("X", "Y", "Z", "QX", "QY", "QZ", "QW"))
+    p.add_argument("--random", type=int, metavar="N", help="N random poses in the action box")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--size", type=int, default=None, help="image size in pixels")
+    p.add_argument("--out", required=True, help="PNG file (numbered when --random N > 1)")
+    p.add_argument("--info", action="store_true", help="print one JSON line per image")
+    _config_args(p)
+    p = command(g, "grid", cmd_scene_grid, "contact sheet of every object, both modes, same poses")
+    p.add_argument("--out", required=True)
+    p.add_argument("--poses", type=int, default=4)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--size", type=int, default=96)
+    _config_args(p)
+
+    def run_args(p: argparse.ArgumentParser) -> None:
+        p.add_argument(
+            "--run", required=True, help="run folder (created on first use; holds config.yaml)"
+        )
+        _config_args(p)
+
+    g = group("dataset", "the image sets S_objects and S_robot")
+    p = command(g, "generate", cmd_dataset_generate, "render the image sets (parallel, resumable)")
+    run_args(p)
+    p = command(
+        g,
+        "export-png",
+        cmd_dataset_export_png,
+        "write <set>/<split>/<class>/*.png (ImageFolder layout)",
+    )
+    run_args(p)
+    p.add_argument("--out", required=True)
+    p.add_argument("--sets", nargs="*", choices=["objects", "robot"])
+
+    g = group("classifier", "BasicNet classifiers M(S_objects), M(S_robot), M_pre(S_robot)")
+    p = command(g, "train", cmd_classifier_train, "train one or more models (resumable)")
+    p.add_argument("--model", nargs="+", choices=["objects", "robot", "robot_pre"], required=True)
+    run_args(p)
+    p = command(
+        g, "evaluate", cmd_classifier_evaluate, "accuracy table, confusion matrices, UMAP figures"
+    )
+    run_args(p)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.version:
+        from nbv import __version__
+
+        print(__version__)
+        return 0
+    if not hasattr(args, "handler"):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.handler(args) or 0)
+    except NbvError as exc:
+        print(f"nbv: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("nbv: interrupted; run the same command again to resume", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

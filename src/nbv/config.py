@@ -1,0 +1,538 @@
+"""Configuration: one frozen dataclass per stage, composed into :class:`ExperimentConfig`.
+
+YAML presets (``src/nbv/presets/*.yaml``, also reachable as ``configs/``) and ``--set key=value``
+overrides map onto the same fields. Every key and value is checked before any work starts;
+a bad one raises :class:`~nbv.errors.ConfigError` with one line naming the key, the value and what
+is allowed. A preset may start with ``extends: OTHER`` to inherit another preset.
+
+Units are in the field names (``_m`` metres, ``_deg`` degrees, ``_px`` pixels).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, Union, get_args, get_origin, get_type_hints
+
+import yaml
+
+from nbv.errors import ConfigError
+
+PRESET_DIR = Path(__file__).parent / "presets"
+
+
+def _f(default: Any, doc: str, *, lo: float | None = None, hi: float | None = None) -> Any:
+    """A dataclass field with a docstring and an optional inclusive numeric range."""
+    meta = {"doc": doc, "lo": lo, "hi": hi}
+    if isinstance(default, (list, dict)):
+        raise TypeError("use tuples for sequence defaults")
+    return field(default=default, metadata=meta)
+
+
+def _sub(cls: type) -> Any:
+    return field(default_factory=cls, metadata={"doc": cls.__doc__ or ""})
+
+
+# --------------------------------------------------------------------------------------- scene
+
+
+@dataclass(frozen=True)
+class ObjectsConfig:
+    """Which objects the scene can hold."""
+
+    set: str = _f(
+        "objects",
+        "objects | distractors | complete | a folder with one mesh file (STL/OBJ) per class",
+    )
+    count: int = _f(0, "use only the first N classes of the set (0 = all)", lo=0)
+    frame: Literal["original", "common"] = _f(
+        "original",
+        "original = the TEOS mesh files' own frames (vertex-mean centred, files 1-5 rotated "
+        "180 deg about x), as the paper's images were made; common = one frame for all shapes",
+    )
+    mesh_scale: float = _f(1.0, "metres per mesh unit for a user mesh folder", lo=1e-9)
+    colour_rgba: tuple[float, float, float, float] = _f(
+        (0.8, 0.8, 0.8, 1.0), "object colour (light grey like the originals)"
+    )
+
+
+@dataclass(frozen=True)
+class ArmConfig:
+    """The arm that holds the object (robot mode)."""
+
+    model: str = _f(
+        "j2s7s300",
+        "j2s7s300 (generated Kinova Gen2 primitive model) | kuka_iiwa | franka_panda | path to a URDF",
+    )
+    ee_link: str = _f("", "end-effector link name for a URDF by path (known models: automatic)")
+    ik_outer_iterations: int = _f(10, "outer IK loop: solve, set joints, measure, repeat", lo=1)
+    ik_inner_iterations: int = _f(100, "PyBullet IK iterations per solve", lo=1)
+    ik_residual_m: float = _f(1e-5, "PyBullet IK residual threshold", lo=0.0)
+    position_tolerance_m: float = _f(1e-3, "a pose counts as reached within this", lo=0.0)
+    orientation_tolerance_deg: float = _f(0.5, "a pose counts as reached within this", lo=0.0)
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """Static pinhole camera (default = the released implementation's)."""
+
+    eye_m: tuple[float, float, float] = _f((0.0, 0.27, 0.55), "camera position (world, m)")
+    direction: tuple[float, float, float] = _f((1.0, 0.0, 0.0), "viewing direction (world)")
+    up: tuple[float, float, float] = _f((0.0, 0.0, 1.0), "up vector (world)")
+    fov_deg: float = _f(54.43, "vertical field of view", lo=1.0, hi=170.0)
+    focal_px: float = _f(0.0, "focal length in pixels at size_px; overrides fov_deg if > 0", lo=0.0)
+    size_px: int = _f(
+        224, "square image size rendered (directly at the classifier's size)", lo=8, hi=2048
+    )
+    near_m: float = _f(0.01, "near clipping plane", lo=1e-4)
+    far_m: float = _f(2.0, "far clipping plane", lo=1e-3)
+
+
+@dataclass(frozen=True)
+class SceneConfig:
+    """The PyBullet scene: arm, held object, camera."""
+
+    mode: Literal["robot", "objects"] = _f(
+        "robot", "robot = the arm holds the object; objects = the object alone at the pose"
+    )
+    objects: ObjectsConfig = _sub(ObjectsConfig)
+    arm: ArmConfig = _sub(ArmConfig)
+    camera: CameraConfig = _sub(CameraConfig)
+    box_min_m: tuple[float, float, float] = _f(
+        (0.4, -0.05, -0.05), "action box lower corner, relative to the camera eye (m)"
+    )
+    box_max_m: tuple[float, float, float] = _f(
+        (0.8, 0.05, 0.05), "action box upper corner, relative to the camera eye (m)"
+    )
+    rotation_sampler: Literal["uniform", "paper"] = _f(
+        "uniform",
+        "uniform = uniform over rotations; paper = U(-1,1)^4 normalised (the original, not uniform)",
+    )
+
+
+# ------------------------------------------------------------------------------ data, classifier
+
+
+@dataclass(frozen=True)
+class DatasetConfig:
+    """The image sets S_objects and S_robot."""
+
+    poses: int = _f(
+        2000, "random poses per class (the same poses for every class and both sets)", lo=10
+    )
+    split: tuple[float, float, float] = _f((0.8, 0.1, 0.1), "train/val/test fractions per class")
+    sets: tuple[str, ...] = _f(("objects", "robot"), "which sets to generate: objects, robot")
+    workers: int = _f(2, "worker processes (one PyBullet client each)", lo=1)
+    chunk_size: int = _f(256, "images per chunk file", lo=1)
+    min_visible_fraction: float = _f(
+        0.0,
+        "resample a robot-mode pose when less of the object is visible than this",
+        lo=0.0,
+        hi=1.0,
+    )
+    max_resample: int = _f(50, "attempts per pose before giving up", lo=1)
+
+
+@dataclass(frozen=True)
+class ClassifierConfig:
+    """BasicNet and its training recipe (paper: Adam 1e-3, wd 1e-4, batch 32, lr/10 every 30)."""
+
+    head: Literal["paper", "code"] = _f(
+        "paper",
+        "paper = global average pool + Linear(128 -> n); code = the released 6272-feature head",
+    )
+    width: float = _f(1.0, "channel multiplier (1.0 = the paper's 32/64/128/128)", lo=0.05, hi=4.0)
+    epochs: int = _f(200, "maximum epochs", lo=1)
+    batch_size: int = _f(32, "training batch size", lo=1)
+    lr: float = _f(1e-3, "Adam learning rate", lo=0.0)
+    weight_decay: float = _f(1e-4, "Adam weight decay", lo=0.0)
+    lr_step_epochs: int = _f(
+        30, "divide the learning rate by lr_gamma every this many epochs", lo=1
+    )
+    lr_gamma: float = _f(0.1, "learning-rate factor at each step", lo=0.0, hi=1.0)
+    rotation_deg: float = _f(45.0, "random rotation augmentation (+- degrees)", lo=0.0, hi=180.0)
+    hflip: bool = _f(
+        False,
+        "random horizontal flip (off: a flip turns an object into its mirror image, and several "
+        "TEOS distractors are mirror images of objects)",
+    )
+    patience: int = _f(
+        0, "early stopping after this many epochs without improvement (0 = off)", lo=0
+    )
+    finetune_epochs: int = _f(0, "epochs for M_pre (0 = same as epochs)", lo=0)
+    bf16: bool = _f(True, "bf16 autocast where the device supports it (training and inference)")
+    device: str = _f("auto", "auto | cpu | cuda | cuda:N")
+    threads: int = _f(0, "torch CPU threads (0 = all cores)", lo=0)
+
+
+# ------------------------------------------------------------------------------ env, agent, eval
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """The next-best-view environment (paper Sec. III)."""
+
+    classifier: Literal["objects", "robot", "robot_pre"] = _f(
+        "objects",
+        "which trained classifier gives the reward: M(S_objects), M(S_robot), M_pre(S_robot)",
+    )
+    steps_per_episode: int = _f(10, "episode length (paper: 100 or 10)", lo=1)
+    observation: Literal["paper", "paper_code", "deployable"] = _f(
+        "paper",
+        "paper = pose + confidence difference (needs the label); paper_code = + true object id; "
+        "deployable = pose + class probabilities (no ground truth)",
+    )
+    fuse_probabilities: bool = _f(False, "deployable: observe probabilities fused over the episode")
+    action_mode: Literal["absolute", "delta"] = _f("absolute", "absolute target pose or a delta")
+    delta_position_m: float = _f(0.05, "delta mode: largest position change per step", lo=0.0)
+    delta_rotation_deg: float = _f(45.0, "delta mode: largest rotation per step", lo=0.0)
+    reward_scale: float = _f(10.0, "reward = scale * confidence difference (code: 10)")
+    first_step_reward: Literal["zero", "cdiff"] = _f(
+        "zero", "zero = the released code's 0 on an episode's first step"
+    )
+    out_of_view_penalty: float = _f(-10.0, "reward when the object is not fully in view")
+    unreachable_penalty: float = _f(-10.0, "reward when the arm cannot reach the pose")
+    object_order: Literal["ascending", "descending", "random"] = _f(
+        "ascending", "which object each new episode holds"
+    )
+    confidence_threshold: float = _f(
+        0.0,
+        "end the episode (terminated) when the true-class confidence exceeds this (0 = off)",
+        lo=0.0,
+        hi=1.0,
+    )
+    visible_fraction: bool = _f(
+        True, "measure the visible fraction of the object each step (one small extra render)"
+    )
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    """Soft Actor-Critic (stable-baselines3) with the paper's settings as defaults."""
+
+    total_steps: int = _f(900_000, "environment steps", lo=1)
+    batch_size: int = _f(256, "SAC batch size", lo=1)
+    tau: float = _f(0.005, "target smoothing", lo=0.0, hi=1.0)
+    gamma: float = _f(0.99, "discount", lo=0.0, hi=1.0)
+    lr: float = _f(3e-4, "learning rate", lo=0.0)
+    buffer_size: int = _f(1_000_000, "replay buffer size", lo=1)
+    learning_starts: int = _f(-1, "steps before learning (-1 = 1000 x number of classes)", lo=-1)
+    train_freq: int = _f(1, "update every N steps", lo=1)
+    gradient_steps: int = _f(1, "gradient steps per update", lo=1)
+    target_update_interval: int = _f(1, "target network update interval", lo=1)
+    ent_coef: str = _f("auto", "entropy coefficient: auto | a number")
+    target_entropy: str = _f("auto", "target entropy: auto | a number")
+    net_arch: tuple[int, ...] = _f((64, 64), "MLP hidden sizes (paper: [64, 64])")
+    n_envs: int = _f(1, "parallel environments (subprocesses when > 1)", lo=1)
+    init_from: str = _f("", "start from this agent's best weights (agent5: agent4)")
+    val_every_steps: int = _f(18_000, "validation interval (steps)", lo=1)
+    val_episodes_per_object: int = _f(5, "validation episodes per object", lo=1)
+    val_steps: int = _f(10, "deterministic steps per validation episode", lo=1)
+    checkpoint_every_steps: int = _f(18_000, "checkpoint (with replay buffer) interval", lo=1)
+    device: str = _f("auto", "auto | cpu | cuda")
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Evaluation of policies and baselines on the same saved start poses."""
+
+    episodes_per_object: int = _f(1000, "random start poses per object (paper 1000)", lo=1)
+    steps: int = _f(10, "actions per episode", lo=1)
+    policies: tuple[str, ...] = _f(
+        ("agent", "start_only", "random", "sweep", "greedy", "oracle"), "policies and baselines"
+    )
+    greedy_candidates: int = _f(8, "greedy look-ahead / oracle: candidate poses per step (K)", lo=1)
+
+
+@dataclass(frozen=True)
+class ReproduceConfig:
+    """What `nbv reproduce` runs."""
+
+    agents: tuple[str, ...] = _f(("agent4", "agent5"), "paper agent presets to train and evaluate")
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    """One experiment: every stage's settings."""
+
+    name: str = _f("nbv", "experiment name")
+    seed: int = _f(0, "the one seed every random stream is derived from", lo=0)
+    scene: SceneConfig = _sub(SceneConfig)
+    dataset: DatasetConfig = _sub(DatasetConfig)
+    classifier: ClassifierConfig = _sub(ClassifierConfig)
+    env: EnvConfig = _sub(EnvConfig)
+    agent: AgentConfig = _sub(AgentConfig)
+    eval: EvalConfig = _sub(EvalConfig)
+    reproduce: ReproduceConfig = _sub(ReproduceConfig)
+
+
+# ------------------------------------------------------------------------------ building
+
+
+def _type_name(tp: Any) -> str:
+    origin = get_origin(tp)
+    if origin is Literal:
+        return " | ".join(str(a) for a in get_args(tp))
+    if origin is tuple:
+        args = get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return f"a list of {_type_name(args[0])}"
+        return f"a list of {len(args)} numbers" if args else "a list"
+    return getattr(tp, "__name__", str(tp))
+
+
+def _coerce(value: Any, tp: Any, key: str) -> Any:
+    """Check ``value`` against the annotation ``tp``; return it in the field's own type."""
+    origin = get_origin(tp)
+    bad = ConfigError(f"{key}: invalid value {value!r} (allowed: {_type_name(tp)})")
+    if origin is Literal:
+        if value not in get_args(tp):
+            raise bad
+        return value
+    if origin in (Union, types.UnionType):
+        for arg in get_args(tp):
+            try:
+                return _coerce(value, arg, key)
+            except ConfigError:
+                continue
+        raise bad
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise bad
+        args = get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_coerce(v, args[0], key) for v in value)
+        if len(value) != len(args):
+            raise bad
+        return tuple(_coerce(v, a, key) for v, a in zip(value, args, strict=True))
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise bad
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise bad
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise bad
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise bad
+        return value
+    raise TypeError(f"unsupported config type {tp!r} for {key}")
+
+
+def from_dict(cls: type, data: dict[str, Any] | None, prefix: str = "") -> Any:
+    """Build the dataclass ``cls`` from a nested dict, rejecting unknown keys and bad values."""
+    data = dict(data or {})
+    if not isinstance(data, dict):
+        raise ConfigError(f"{prefix or 'config'}: expected a mapping, got {data!r}")
+    hints = get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        key = f"{prefix}{unknown[0]}"
+        raise ConfigError(f"unknown key '{key}' (allowed: {', '.join(sorted(fields))})")
+    kwargs: dict[str, Any] = {}
+    for name, f in fields.items():
+        if name not in data:
+            continue
+        key = f"{prefix}{name}"
+        tp = hints[name]
+        value = data[name]
+        if dataclasses.is_dataclass(tp):
+            if not isinstance(value, dict):
+                raise ConfigError(f"{key}: expected a mapping of settings, got {value!r}")
+            kwargs[name] = from_dict(tp, value, f"{key}.")  # type: ignore[arg-type]
+            continue
+        value = _coerce(value, tp, key)
+        lo, hi = f.metadata.get("lo"), f.metadata.get("hi")
+        for v in value if isinstance(value, tuple) else (value,):
+            number = isinstance(v, (int, float)) and not isinstance(v, bool)
+            if number and (v != v or (lo is not None and v < lo) or (hi is not None and v > hi)):
+                rng = f"[{'-inf' if lo is None else lo}, {'inf' if hi is None else hi}]"
+                raise ConfigError(f"{key}: invalid value {value!r} (allowed: a number in {rng})")
+        kwargs[name] = value
+    return cls(**kwargs)
+
+
+def to_dict(cfg: Any) -> dict[str, Any]:
+    """Plain nested dict (tuples as lists) for YAML."""
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(cfg):
+        v = getattr(cfg, f.name)
+        if dataclasses.is_dataclass(v):
+            out[f.name] = to_dict(v)
+        elif isinstance(v, tuple):
+            out[f.name] = list(v)
+        else:
+            out[f.name] = v
+    return out
+
+
+def deep_merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = deep_merge(out[k], v)
+        else:
+            out[k] = v
+    return out
+
+
+def preset_names() -> list[str]:
+    return sorted(p.stem for p in PRESET_DIR.glob("*.yaml"))
+
+
+def _read_yaml(path: Path) -> dict[str, Any]:
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ConfigError(f"config file {str(path)!r}: cannot read ({exc.strerror})") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"config file {str(path)!r}: not valid YAML ({exc})") from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"config file {str(path)!r}: expected a mapping at the top level")
+    return data
+
+
+def _resolve_source(source: str) -> Path:
+    path = Path(source)
+    if path.suffix in (".yaml", ".yml") or path.exists():
+        if not path.exists():
+            raise ConfigError(f"config file {source!r}: no such file")
+        return path
+    preset = PRESET_DIR / f"{source}.yaml"
+    if not preset.exists():
+        raise ConfigError(
+            f"config {source!r}: neither a file nor a preset (presets: {', '.join(preset_names())})"
+        )
+    return preset
+
+
+def load_raw(source: str, _seen: tuple[str, ...] = ()) -> dict[str, Any]:
+    """Read a preset name or YAML file into a nested dict, following ``extends``."""
+    path = _resolve_source(source)
+    if str(path.resolve()) in _seen:
+        raise ConfigError(f"config {source!r}: 'extends' forms a cycle")
+    data = _read_yaml(path)
+    parent = data.pop("extends", None)
+    if parent is None:
+        return data
+    if not isinstance(parent, str):
+        raise ConfigError(f"{path}: extends: invalid value {parent!r} (allowed: a preset or file)")
+    if not Path(parent).is_absolute() and (path.parent / parent).exists():
+        parent = str(path.parent / parent)
+    return deep_merge(load_raw(parent, (*_seen, str(path.resolve()))), data)
+
+
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """``'a.b.c=value'`` -> (['a','b','c'], value parsed as YAML)."""
+    if "=" not in text:
+        raise ConfigError(f"--set {text!r}: expected key.path=value")
+    key, raw = text.split("=", 1)
+    key = key.strip()
+    if not key or any(not part for part in key.split(".")):
+        raise ConfigError(f"--set {text!r}: empty key")
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else ""
+    except yaml.YAMLError:
+        value = raw
+    return key.split("."), value
+
+
+def apply_overrides(data: dict[str, Any], overrides: typing.Iterable[str]) -> dict[str, Any]:
+    out = dict(data)
+    for text in overrides:
+        parts, value = parse_override(text)
+        node = out
+        for part in parts[:-1]:
+            child = node.get(part)
+            child = dict(child) if isinstance(child, dict) else {}
+            node[part] = child
+            node = child
+        node[parts[-1]] = value
+    return out
+
+
+def load_config(
+    source: str | None = "quick", overrides: typing.Iterable[str] = ()
+) -> ExperimentConfig:
+    """Load a preset or YAML file, apply ``key.path=value`` overrides, and validate everything."""
+    data = load_raw(source) if source else {}
+    data = apply_overrides(data, overrides)
+    cfg = from_dict(ExperimentConfig, data)
+    validate(cfg)
+    return cfg
+
+
+def validate(cfg: ExperimentConfig) -> None:
+    """Checks that involve more than one field."""
+    s = cfg.dataset.split
+    if abs(sum(s) - 1.0) > 1e-6 or min(s) < 0:
+        raise ConfigError(
+            f"dataset.split: invalid value {list(s)} (allowed: 3 fractions >= 0 summing to 1)"
+        )
+    for name in cfg.dataset.sets:
+        if name not in ("objects", "robot"):
+            raise ConfigError(f"dataset.sets: invalid value {name!r} (allowed: objects, robot)")
+    lo, hi = cfg.scene.box_min_m, cfg.scene.box_max_m
+    if any(a > b for a, b in zip(lo, hi, strict=True)):
+        raise ConfigError(
+            f"scene.box_min_m: {list(lo)} exceeds scene.box_max_m {list(hi)} on some axis"
+        )
+    if cfg.scene.camera.near_m >= cfg.scene.camera.far_m:
+        raise ConfigError(
+            f"scene.camera.near_m: {cfg.scene.camera.near_m} must be below far_m {cfg.scene.camera.far_m}"
+        )
+    for name in ("ent_coef", "target_entropy"):
+        v = getattr(cfg.agent, name)
+        if v != "auto" and not v.startswith("auto_"):
+            try:
+                float(v)
+            except ValueError:
+                raise ConfigError(
+                    f"agent.{name}: invalid value {v!r} (allowed: auto | a number)"
+                ) from None
+    if not cfg.agent.net_arch or min(cfg.agent.net_arch) < 1:
+        raise ConfigError(
+            f"agent.net_arch: invalid value {list(cfg.agent.net_arch)} (allowed: positive sizes)"
+        )
+    dev = cfg.classifier.device
+    if dev not in ("auto", "cpu", "cuda") and not dev.startswith("cuda:"):
+        raise ConfigError(
+            f"classifier.device: invalid value {dev!r} (allowed: auto | cpu | cuda | cuda:N)"
+        )
+    if cfg.agent.device not in ("auto", "cpu", "cuda"):
+        raise ConfigError(
+            f"agent.device: invalid value {cfg.agent.device!r} (allowed: auto | cpu | cuda)"
+        )
+
+
+def save_config(cfg: ExperimentConfig, path: Path) -> None:
+    from nbv.io import atomic_write_text
+
+    atomic_write_text(path, yaml.safe_dump(to_dict(cfg), sort_keys=False))
+
+
+def describe(cls: type = ExperimentConfig, prefix: str = "") -> list[str]:
+    """One line per key with its default and doc (for `nbv config keys`)."""
+    lines = []
+    hints = get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        tp = hints[f.name]
+        if dataclasses.is_dataclass(tp):
+            lines.extend(describe(tp, f"{prefix}{f.name}."))  # type: ignore[arg-type]
+        else:
+            default = f.default
+            lines.append(f"{prefix}{f.name} = {default!r}  # {f.metadata.get('doc', '')}")
+    return lines

@@ -1,0 +1,305 @@
+"""The next-best-view environment (paper Sec. III), a Gymnasium env registered as
+``nbv/NextBestView-v0``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Protocol
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from nbv.classifier.metrics import confidence_difference, fuse_probabilities
+from nbv.config import ExperimentConfig, load_config
+from nbv.errors import ConfigError, DataError
+from nbv.geometry import normalize_quat, quat_multiply, rotvec_to_quat
+from nbv.sim.scene import Scene, View
+
+
+class ProbabilityModel(Protocol):
+    """Anything that maps uint8 images (N, H, W, 3) to class probabilities (N, C)."""
+
+    def predict_proba(self, images_uint8_nhwc: np.ndarray) -> np.ndarray: ...
+
+
+def compute_reward(
+    cdiff: float, first_step: bool, in_view: bool, reachable: bool, cfg: Any
+) -> tuple[float, dict[str, float]]:
+    """Reward and its terms (paper: r = C_diff(O_target) in [-1, 1]; released code: x10, 0 on an
+    episode's first step, -10 when the object is not fully in view).
+
+    Returns ``(reward, terms)``; the terms go into ``info["reward_terms"]``.
+    """
+    terms = {"cdiff": 0.0, "out_of_view": 0.0, "unreachable": 0.0}
+    if not reachable:
+        terms["unreachable"] = float(cfg.unreachable_penalty)
+    elif not in_view:
+        terms["out_of_view"] = float(cfg.out_of_view_penalty)
+    elif not (first_step and cfg.first_step_reward == "zero"):
+        terms["cdiff"] = float(cfg.reward_scale) * float(cdiff)
+    return float(sum(terms.values())), terms
+
+
+class NextBestViewEnv(gym.Env):
+    """Move the held object to the pose that makes the classifier sure of the true class.
+
+    ## Description
+    A robot arm (robot mode) holds one TEOS L1 object in front of a static camera, or the object
+    floats alone at the pose (objects mode). Each step commands a new pose; the scene is rendered
+    and classified by a frozen BasicNet, and the reward is its confidence difference
+    C_diff = C(true) - max_other C (Korbach et al., Sec. III).
+
+    ## Action Space
+    ``Box(-1, 1, (7,), float32)``. ``absolute`` (paper): the first 3 map linearly onto the action
+    box (camera eye + [0.4..0.8, -0.05..0.05, -0.05..0.05] m), the last 4 are a quaternion
+    (normalised; a zero vector means the identity). ``delta``: the first 3 times
+    ``delta_position_m`` move the object (clipped to the box), the next 3 times
+    ``delta_rotation_deg`` are a rotation vector applied to the current orientation, the last one is
+    unused. Values outside [-1, 1] are clipped and counted in ``info["action_clipped"]``; NaN or
+    inf raise ``ValueError``.
+
+    ## Observation Space
+    ``Box(float32)``: the achieved pose (position scaled so the action box is [-1, 1]^3, clipped to
+    [-2, 2]; quaternion) followed by: ``paper`` - C_diff (1; needs the true label);
+    ``paper_code`` - C_diff and the true class one-hot (as the released code); ``deployable`` -
+    the class probabilities (n; no ground truth), fused over the episode's views if
+    ``fuse_probabilities``.
+
+    ## Rewards
+    ``reward_scale * C_diff`` (default 10, range [-10, 10]); ``out_of_view_penalty`` (default -10)
+    when the image border cuts the object; ``unreachable_penalty`` when the arm cannot reach the
+    pose; 0 on an episode's first step when ``first_step_reward == "zero"`` (released code).
+    The terms are in ``info["reward_terms"]``.
+
+    ## Starting State
+    The next object (``object_order``: ascending, descending or random) at a random pose of the
+    action box that the arm reaches and where the object is in view; the start view is rendered and
+    classified once.
+
+    ## Episode End
+    ``truncated`` after ``steps_per_episode`` steps; ``terminated`` when
+    ``confidence_threshold > 0`` and the true-class confidence reaches it (the paper's stopping rule).
+
+    ## Arguments
+    ``config``: an :class:`~nbv.config.ExperimentConfig`, a preset name or YAML path;
+    ``classifier``: a :class:`ProbabilityModel` or a checkpoint path (default: the run's
+    ``classifiers/<env.classifier>/best.pt``); ``run``: the run folder; ``overrides``: ``key=value``
+    strings applied to a preset.
+    """
+
+    metadata = {"render_modes": ["rgb_array"]}
+
+    def __init__(
+        self,
+        config: ExperimentConfig | str = "quick",
+        classifier: ProbabilityModel | str | Path | None = None,
+        run: str | Path | None = None,
+        overrides: tuple[str, ...] | list[str] = (),
+        render_mode: str | None = None,
+        threads: int = 0,
+    ) -> None:
+        super().__init__()
+        self.cfg = load_config(config, overrides) if isinstance(config, str) else config
+        self.render_mode = render_mode
+        self.classifier = _load_classifier(self.cfg, classifier, run, threads)
+        self.scene = Scene(self.cfg.scene)
+        self.n_classes = self.scene.n_classes
+        e = self.cfg.env
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(7,), dtype=np.float32)
+        extra = {"paper": 1, "paper_code": 1 + self.n_classes, "deployable": self.n_classes}[
+            e.observation
+        ]
+        low = np.concatenate(
+            [
+                np.full(3, -2.0),
+                np.full(4, -1.0),
+                np.full(extra, -1.0 if e.observation != "deployable" else 0.0),
+            ]
+        )
+        high = np.concatenate([np.full(3, 2.0), np.ones(4), np.ones(extra)])
+        self.observation_space = spaces.Box(
+            low.astype(np.float32), high.astype(np.float32), dtype=np.float32
+        )
+        self._box_lo, self._box_hi = self.scene.box_lo_m, self.scene.box_hi_m
+        self._episode = -1
+        self._object = 0
+        self._steps = 0
+        self._view: View | None = None
+        self._probs = np.full(self.n_classes, 1.0 / self.n_classes)
+        self._fused = self._probs.copy()
+
+    # ------------------------------------------------------------------ action -> pose
+    def action_to_pose(self, action: np.ndarray) -> np.ndarray:
+        """The commanded world pose (7,) for a (clipped) action."""
+        lo, hi = self._box_lo, self._box_hi
+        if self.cfg.env.action_mode == "absolute":
+            pos = lo + (action[:3] + 1.0) * 0.5 * (hi - lo)
+            quat = normalize_quat(action[3:7])
+        else:
+            assert self._view is not None
+            current = self._view.pose.achieved
+            pos = np.clip(current[:3] + action[:3] * self.cfg.env.delta_position_m, lo, hi)
+            rot = rotvec_to_quat(action[3:6] * np.radians(self.cfg.env.delta_rotation_deg))
+            quat = normalize_quat(quat_multiply(rot, current[3:7]))
+        return np.concatenate([pos, quat])
+
+    def _check_action(self, action: Any) -> tuple[np.ndarray, int]:
+        a = np.asarray(action, dtype=np.float64).reshape(-1)
+        if a.shape != (7,):
+            raise ValueError(f"action must have 7 numbers, got shape {np.shape(action)}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"action contains NaN or inf: {a.tolist()}")
+        clipped = int(np.count_nonzero((a < -1.0) | (a > 1.0)))
+        return np.clip(a, -1.0, 1.0), clipped
+
+    # ------------------------------------------------------------------ observe
+    def _look(self, pose: np.ndarray, warm_start: bool) -> None:
+        self._view = self.scene.view(
+            pose, visibility=self.cfg.env.visible_fraction, warm_start=warm_start
+        )
+        self._probs = np.asarray(
+            self.classifier.predict_proba(self._view.image[None])[0], dtype=np.float64
+        )
+        self._fused = (
+            fuse_probabilities([self._fused, self._probs])
+            if self._steps > 0
+            else self._probs.copy()
+        )
+
+    @property
+    def cdiff(self) -> float:
+        return float(confidence_difference(self._probs, self._object))
+
+    def _get_obs(self) -> np.ndarray:
+        assert self._view is not None
+        pose = self._view.pose.achieved
+        pos = np.clip(
+            2.0 * (pose[:3] - self._box_lo) / (self._box_hi - self._box_lo) - 1.0, -2.0, 2.0
+        )
+        e = self.cfg.env
+        if e.observation == "paper":
+            extra = [self.cdiff]
+        elif e.observation == "paper_code":
+            extra = [self.cdiff, *np.eye(self.n_classes)[self._object]]
+        else:
+            extra = list(self._fused if e.fuse_probabilities else self._probs)
+        return np.concatenate([pos, pose[3:7], extra]).astype(np.float32)
+
+    def _get_info(self) -> dict[str, Any]:
+        assert self._view is not None
+        v = self._view
+        return {
+            "true_class": self._object,
+            "predicted_class": int(np.argmax(self._probs)),
+            "probabilities": self._probs.astype(np.float32),
+            "fused_probabilities": self._fused.astype(np.float32),
+            "cdiff": self.cdiff,
+            "conf_true": float(self._probs[self._object]),
+            "achieved_pose": v.pose.achieved.copy(),
+            "commanded_pose": v.pose.commanded.copy(),
+            "position_error_m": v.pose.position_error_m,
+            "orientation_error_deg": v.pose.orientation_error_deg,
+            "reachable": v.pose.reachable,
+            "in_view": v.in_view,
+            "visible_fraction": v.visible_fraction,
+            "step": self._steps,
+        }
+
+    # ------------------------------------------------------------------ gym API
+    def _next_object(self) -> int:
+        order = self.cfg.env.object_order
+        if order == "ascending":
+            return self._episode % self.n_classes
+        if order == "descending":
+            return self.n_classes - 1 - self._episode % self.n_classes
+        return int(self.np_random.integers(self.n_classes))
+
+    def start_pose(self) -> np.ndarray:
+        """A random start pose the arm reaches and where the object is fully in view."""
+        for _ in range(200):
+            pose = self.scene.sample_poses(self.np_random, 1)[0]
+            result = self.scene.move_to(pose, warm_start=False)
+            if result.reachable and self.scene.in_view():
+                return result.commanded
+        raise ConfigError(
+            "env: no reachable in-view start pose in 200 tries; check scene.box_min_m/box_max_m and scene.arm"
+        )
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        """``options``: ``object`` (class index) and ``pose`` (7) fix the episode (evaluation)."""
+        super().reset(seed=seed)
+        if seed is not None:
+            self._episode = -1
+        self._episode += 1
+        options = options or {}
+        self._object = int(options["object"]) if "object" in options else self._next_object()
+        self.scene.set_object(self._object)
+        self._steps = 0
+        pose = (
+            np.asarray(options["pose"], dtype=np.float64)
+            if "pose" in options
+            else self.start_pose()
+        )
+        self._look(pose, warm_start=False)
+        return self._get_obs(), self._get_info()
+
+    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        if self._view is None:
+            raise RuntimeError("call reset() before step()")
+        a, clipped = self._check_action(action)
+        self._steps += 1
+        self._look(self.action_to_pose(a), warm_start=True)
+        assert self._view is not None
+        reward, terms = compute_reward(
+            self.cdiff,
+            self._steps == 1,
+            self._view.in_view,
+            self._view.pose.reachable,
+            self.cfg.env,
+        )
+        e = self.cfg.env
+        terminated = (
+            e.confidence_threshold > 0 and self._probs[self._object] >= e.confidence_threshold
+        )
+        truncated = self._steps >= e.steps_per_episode
+        info = self._get_info()
+        info["reward_terms"] = terms
+        info["action_clipped"] = clipped
+        return self._get_obs(), reward, bool(terminated), bool(truncated), info
+
+    def render(self) -> np.ndarray | None:  # type: ignore[override]
+        return None if self._view is None else self._view.image.copy()
+
+    def close(self) -> None:
+        self.scene.close()
+
+
+def _load_classifier(
+    cfg: ExperimentConfig, classifier: Any, run: str | Path | None, threads: int
+) -> Any:
+    if classifier is not None and not isinstance(classifier, (str, Path)):
+        if not hasattr(classifier, "predict_proba"):
+            raise TypeError("classifier must have predict_proba(images) -> probabilities")
+        return classifier
+    from nbv.classifier import Predictor
+
+    if classifier is None:
+        if run is None:
+            raise ConfigError(
+                "env: give a classifier (a checkpoint path or a model) or the run folder that has one"
+            )
+        classifier = Path(run) / "classifiers" / cfg.env.classifier / "best.pt"
+        if not Path(classifier).exists():
+            raise DataError(
+                f"env.classifier {cfg.env.classifier!r} is not trained in {str(run)!r} ({classifier} missing): "
+                f"run `nbv classifier train --model {cfg.env.classifier} --run {run}` first"
+            )
+    return Predictor.from_checkpoint(
+        classifier,
+        device=cfg.classifier.device,
+        fast="auto" if cfg.classifier.bf16 else "fp32",
+        threads=threads,
+    )

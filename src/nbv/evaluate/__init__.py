@@ -1,0 +1,1 @@
+"""Evaluation: rollouts of policies and baselines, metrics, figures and the report."""

@@ -1,0 +1,84 @@
+"""Figures only (matplotlib, Agg backend): no metrics are computed here."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from nbv.io import atomic_save_with
+
+
+def _plt():  # type: ignore[no-untyped-def]
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig, path: Path) -> None:  # type: ignore[no-untyped-def]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_save_with(path, lambda p: fig.savefig(p, dpi=120, format="png", bbox_inches="tight"))
+    _plt().close(fig)
+
+
+def _short(name: str) -> str:
+    return name.replace("Object_", "O").replace("Distractor_", "D")
+
+
+def confusion(cm: np.ndarray, names: Sequence[str], path: Path, title: str) -> None:
+    """Row-normalised confusion matrix (rows: true class)."""
+    plt = _plt()
+    n = len(names)
+    fig, ax = plt.subplots(figsize=(max(4, 0.35 * n + 2), max(3.5, 0.35 * n + 1.5)))
+    im = ax.imshow(cm, vmin=0, vmax=1, cmap="Blues")
+    ticks = [_short(s) for s in names]
+    ax.set_xticks(range(n), ticks, rotation=90, fontsize=7)
+    ax.set_yticks(range(n), ticks, fontsize=7)
+    ax.set_xlabel("predicted")
+    ax.set_ylabel("true")
+    ax.set_title(title, fontsize=9)
+    fig.colorbar(im, ax=ax, fraction=0.046)
+    _save(fig, path)
+
+
+def umap_embedding(
+    probs: np.ndarray,
+    labels: np.ndarray,
+    names: Sequence[str],
+    path: Path,
+    title: str,
+    seed: int = 0,
+) -> None:
+    """2-D UMAP of softmax outputs, coloured by true class (as the paper's figures)."""
+    import warnings
+
+    plt = _plt()
+    n = len(probs)
+    if n < 5:
+        return
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        import umap
+
+        reducer = umap.UMAP(
+            n_neighbors=min(15, n - 1),
+            random_state=seed,
+            n_jobs=1,
+            init="random" if n < 30 else "spectral",
+        )
+        xy = reducer.fit_transform(probs)
+    fig, ax = plt.subplots(figsize=(6, 5))
+    cmap = plt.get_cmap("tab20", len(names))
+    for k, name in enumerate(names):
+        sel = labels == k
+        if np.any(sel):
+            ax.scatter(xy[sel, 0], xy[sel, 1], s=6, color=cmap(k), label=_short(name))
+    ax.legend(fontsize=6, markerscale=2, ncol=2, loc="best")
+    ax.set_xticks([])
+    ax.set_yticks([])
+    ax.set_title(title, fontsize=9)
+    _save(fig, path)

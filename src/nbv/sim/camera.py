@@ -1,0 +1,99 @@
+"""A static pinhole camera: intrinsics, extrinsics, TinyRenderer images and a projection test."""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+
+from nbv.config import CameraConfig
+from nbv.sim.world import World
+
+
+class Frame(NamedTuple):
+    rgb: np.ndarray  # (H, W, 3) uint8
+    segmentation: np.ndarray | None  # (H, W) int32 body ids (-1 = background), if asked for
+
+
+def fov_from_focal(focal_px: float, size_px: int) -> float:
+    """Vertical field of view (deg) of a pinhole with this focal length at this image size."""
+    return math.degrees(2.0 * math.atan(size_px / (2.0 * focal_px)))
+
+
+class Camera:
+    """Pinhole camera at ``eye_m`` looking along ``direction``.
+
+    Renders headless on the CPU (TinyRenderer), white background, no shadows, directly at the
+    size the classifier needs (the first implementation rendered 720x720 and resized to 224).
+    """
+
+    def __init__(self, world: World, cfg: CameraConfig) -> None:
+        self.world = world
+        self.cfg = cfg
+        self.size_px = cfg.size_px
+        self.fov_deg = (
+            fov_from_focal(cfg.focal_px, cfg.size_px) if cfg.focal_px > 0 else cfg.fov_deg
+        )
+        self.eye = np.asarray(cfg.eye_m, dtype=np.float64)
+        forward = np.asarray(cfg.direction, dtype=np.float64)
+        self.forward = forward / np.linalg.norm(forward)
+        up = np.asarray(cfg.up, dtype=np.float64)
+        right = np.cross(self.forward, up)
+        self.right = right / np.linalg.norm(right)
+        self.up = np.cross(self.right, self.forward)
+        p = world.p
+        self.view = p.computeViewMatrix(
+            self.eye.tolist(), (self.eye + self.forward).tolist(), self.up.tolist()
+        )
+        self.projection = p.computeProjectionMatrixFOV(self.fov_deg, 1.0, cfg.near_m, cfg.far_m)
+        self.focal_px = self.size_px / (2.0 * math.tan(math.radians(self.fov_deg) / 2.0))
+
+    def render(self, segmentation: bool = False, size_px: int | None = None) -> Frame:
+        """One RGB image (uint8), and the per-pixel body ids when ``segmentation``."""
+        p = self.world.p
+        size = size_px or self.size_px
+        flags = 0 if segmentation else p.ER_NO_SEGMENTATION_MASK
+        _, _, rgba, _, seg = self.world.call(
+            "getCameraImage",
+            size,
+            size,
+            self.view,
+            self.projection,
+            renderer=p.ER_TINY_RENDERER,
+            shadow=0,
+            flags=flags,
+        )
+        rgb = np.ascontiguousarray(
+            np.asarray(rgba, dtype=np.uint8).reshape(size, size, 4)[:, :, :3]
+        )
+        mask = np.asarray(seg, dtype=np.int32).reshape(size, size) if segmentation else None
+        return Frame(rgb, mask)
+
+    def project(self, points_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Pixel coordinates (u right, v down; (0, 0) = the top-left corner) and depth (m)."""
+        rel = np.asarray(points_world, dtype=np.float64) - self.eye
+        depth = rel @ self.forward
+        x, y = rel @ self.right, rel @ self.up
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = self.size_px / 2.0 + self.focal_px * x / depth
+            v = self.size_px / 2.0 - self.focal_px * y / depth
+        return np.stack([u, v], axis=-1), depth
+
+    def fully_in_view(self, points_world: np.ndarray) -> bool:
+        """Whether every point projects inside the image and between the clipping planes.
+
+        With the object's mesh vertices this is exact for "the image border does not cut the
+        silhouette" (the silhouette lies inside the convex hull of the projected vertices).
+        The first implementation projected only 2 corners of the bounding box.
+        """
+        uv, depth = self.project(points_world)
+        inside = (
+            (depth > self.cfg.near_m)
+            & (depth < self.cfg.far_m)
+            & (uv[:, 0] >= 0)
+            & (uv[:, 0] <= self.size_px)
+            & (uv[:, 1] >= 0)
+            & (uv[:, 1] <= self.size_px)
+        )
+        return bool(np.all(inside))

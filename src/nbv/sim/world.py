@@ -1,0 +1,75 @@
+"""One PyBullet client per :class:`World`; no global simulator state anywhere in nbv."""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import os
+import sys
+from types import ModuleType
+from typing import Any
+
+_PYBULLET: ModuleType | None = None
+
+
+def import_pybullet() -> ModuleType:
+    """Import pybullet without its "pybullet build time" line on stdout (it would corrupt JSON
+    output such as ``nbv scene render --info``)."""
+    global _PYBULLET
+    if _PYBULLET is not None:
+        return _PYBULLET
+    if "pybullet" in sys.modules:
+        _PYBULLET = sys.modules["pybullet"]
+        return _PYBULLET
+    sys.stdout.flush()
+    saved = os.dup(1)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 1)
+        import pybullet
+
+        # flush C stdio while it still points at /dev/null (no-op where libc is not found)
+        with contextlib.suppress(OSError, AttributeError):
+            ctypes.CDLL(None).fflush(None)
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+        os.close(devnull)
+    _PYBULLET = pybullet
+    return pybullet
+
+
+class World:
+    """Owns one DIRECT-mode PyBullet client. Gravity is 0: everything is teleported, as in the
+    paper (no dynamics). ``close()`` is safe to call twice."""
+
+    def __init__(self) -> None:
+        self.p = import_pybullet()
+        self.id: int = self.p.connect(self.p.DIRECT)
+        if self.id < 0:  # pragma: no cover
+            raise RuntimeError("could not start a PyBullet client")
+        self.p.setGravity(0, 0, 0, physicsClientId=self.id)
+
+    def call(self, fn: str, *args: Any, **kwargs: Any) -> Any:
+        """``world.call("getBasePositionAndOrientation", body)`` with this client's id."""
+        return getattr(self.p, fn)(*args, physicsClientId=self.id, **kwargs)
+
+    @property
+    def connected(self) -> bool:
+        return self.id >= 0 and bool(self.p.isConnected(physicsClientId=self.id))
+
+    def close(self) -> None:
+        if self.id >= 0:
+            with contextlib.suppress(Exception):  # already gone
+                self.p.disconnect(physicsClientId=self.id)
+            self.id = -1
+
+    def __enter__(self) -> World:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def __del__(self) -> None:  # pragma: no cover - best effort
+        with contextlib.suppress(Exception):
+            self.close()

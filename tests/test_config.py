@@ -1,0 +1,142 @@
+"""Configuration: presets load, overrides apply, bad keys and values fail with one clear line."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from nbv.config import ExperimentConfig, load_config, preset_names, to_dict
+from nbv.errors import ConfigError
+from nbv.run import open_run, overlay
+
+
+def test_every_preset_loads():
+    names = preset_names()
+    for required in (
+        "tiny",
+        "quick",
+        "paper",
+        "agent1",
+        "agent2",
+        "agent3",
+        "agent4",
+        "agent5",
+        "paper_camera",
+    ):
+        assert required in names
+    for name in names:
+        assert isinstance(load_config(name), ExperimentConfig)
+
+
+def test_paper_defaults_are_the_published_settings():
+    cfg = load_config("paper")
+    assert cfg.scene.camera.eye_m == (0.0, 0.27, 0.55)
+    assert cfg.scene.camera.fov_deg == pytest.approx(54.43)
+    assert cfg.scene.camera.size_px == 224
+    assert cfg.dataset.poses == 2000
+    assert (cfg.classifier.lr, cfg.classifier.weight_decay, cfg.classifier.batch_size) == (
+        1e-3,
+        1e-4,
+        32,
+    )
+    assert cfg.classifier.hflip is False
+    a = cfg.agent
+    assert (a.batch_size, a.tau, a.lr, a.buffer_size, a.gamma, a.net_arch) == (
+        256,
+        0.005,
+        3e-4,
+        1_000_000,
+        0.99,
+        (64, 64),
+    )
+    assert load_config("paper_camera").scene.camera.eye_m == (0.003, 0.23, 0.53)
+
+
+def test_agent_presets_match_the_paper_table():
+    table = {
+        "agent1": ("objects", "robot", 100, ""),
+        "agent2": ("robot_pre", "robot", 100, ""),
+        "agent3": ("objects", "objects", 100, ""),
+        "agent4": ("objects", "objects", 10, ""),
+        "agent5": ("robot_pre", "robot", 10, "agent4"),
+    }
+    base = load_config("quick")
+    for name, (clf, mode, steps, init) in table.items():
+        cfg = overlay(base, name)
+        assert (
+            cfg.env.classifier,
+            cfg.scene.mode,
+            cfg.env.steps_per_episode,
+            cfg.agent.init_from,
+        ) == (clf, mode, steps, init)
+        assert cfg.dataset == base.dataset  # the overlay changes only what the paper's table names
+
+
+def test_overrides_are_typed():
+    cfg = load_config(
+        "tiny", ["scene.camera.size_px=48", "agent.net_arch=[32, 32]", "env.observation=deployable"]
+    )
+    assert cfg.scene.camera.size_px == 48
+    assert cfg.agent.net_arch == (32, 32)
+    assert cfg.env.observation == "deployable"
+
+
+@pytest.mark.parametrize(
+    ("override", "needle"),
+    [
+        ("scene.camra.size_px=3", "unknown key 'scene.camra'"),
+        ("scene.camera.size_px=abc", "scene.camera.size_px: invalid value 'abc'"),
+        (
+            "scene.camera.size_px=2",
+            "scene.camera.size_px: invalid value 2 (allowed: a number in [8",
+        ),
+        ("scene.mode=arm", "scene.mode: invalid value 'arm' (allowed: robot | objects)"),
+        ("classifier.hflip=3", "classifier.hflip: invalid value 3 (allowed: bool)"),
+        ("dataset.split=[0.5, 0.5, 0.5]", "dataset.split"),
+        ("scene.camera.eye_m=[1, 2]", "scene.camera.eye_m: invalid value [1, 2]"),
+        ("agent.ent_coef=lots", "agent.ent_coef: invalid value 'lots'"),
+        ("nokey", "expected key.path=value"),
+    ],
+)
+def test_bad_values_name_key_value_and_allowed(override, needle):
+    with pytest.raises(ConfigError) as err:
+        load_config("tiny", [override])
+    msg = str(err.value)
+    assert needle in msg
+    assert "\n" not in msg
+
+
+def test_unknown_preset_lists_presets():
+    with pytest.raises(ConfigError, match="presets: .*quick"):
+        load_config("quik")
+
+
+def test_yaml_file_with_extends(tmp_path: Path):
+    f = tmp_path / "mine.yaml"
+    f.write_text("extends: tiny\nscene:\n  camera:\n    size_px: 40\n")
+    cfg = load_config(str(f))
+    assert cfg.scene.camera.size_px == 40
+    assert cfg.scene.objects.count == 3  # from tiny
+    (tmp_path / "bad.yaml").write_text("scene: [1, 2\n")
+    with pytest.raises(ConfigError, match="not valid YAML"):
+        load_config(str(tmp_path / "bad.yaml"))
+
+
+def test_run_folder_keeps_its_config(tmp_path: Path):
+    run, cfg = open_run(tmp_path / "r", "tiny", ["seed=3"])
+    assert (run / "config.yaml").exists()
+    run2, cfg2 = open_run(tmp_path / "r")
+    assert cfg2 == cfg
+    open_run(tmp_path / "r", None, ["seed=3"])  # the same value is fine
+    with pytest.raises(ConfigError, match="seed: run has 3, given 4"):
+        open_run(tmp_path / "r", None, ["seed=4"])
+
+
+def test_round_trip_through_yaml():
+    import yaml
+
+    from nbv.config import from_dict
+
+    cfg = load_config("quick")
+    assert from_dict(ExperimentConfig, yaml.safe_load(yaml.safe_dump(to_dict(cfg)))) == cfg
