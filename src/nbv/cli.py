@@ -164,6 +164,40 @@ def cmd_classifier_evaluate(args: argparse.Namespace) -> None:
     print(f"tables, confusion matrices and UMAP figures in {run / 'classifiers'}")
 
 
+def agent_config(cfg, agent: str, observation: str | None):  # type: ignore[no-untyped-def]
+    """The run's config with an agent preset (and optionally another observation) on top."""
+    import dataclasses
+
+    from nbv.agent.sac import check_agent_name
+    from nbv.run import overlay
+
+    check_agent_name(agent)
+    acfg = overlay(cfg, agent)
+    name = agent
+    if observation and observation != acfg.env.observation:
+        acfg = dataclasses.replace(acfg, env=dataclasses.replace(acfg.env, observation=observation))
+        name = f"{agent}-{observation}"
+    return name, acfg
+
+
+def cmd_agent_train(args: argparse.Namespace) -> None:
+    from nbv.agent.sac import agent_dir, train_agent
+    from nbv.study import record_time
+
+    run, cfg = _run(args)
+    name, acfg = agent_config(cfg, args.agent, args.observation)
+    import time
+
+    t0 = time.perf_counter()
+    summary = train_agent(acfg, run, name)
+    record_time(run, f"agent_{name}", time.perf_counter() - t0)
+    print(
+        f"agent {name}: {summary['steps']} steps ({summary['steps_per_second_this_call']} steps/s this call), "
+        f"validation mean C_diff final {summary['final_validation_mean_cdiff']:+.3f}, best "
+        f"{summary['best_validation_mean_cdiff']:+.3f} -> {agent_dir(run, name)}"
+    )
+
+
 # ----------------------------------------------------------------------------- parser
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
@@ -248,6 +282,16 @@ def build_parser() -> argparse.ArgumentParser:
     run_args(p)
     p = command(
         g, "evaluate", cmd_classifier_evaluate, "accuracy table, confusion matrices, UMAP figures"
+    )
+    run_args(p)
+    g = group("agent", "SAC agents of the paper (agent1..agent5)")
+    p = command(g, "train", cmd_agent_train, "train (or resume) one agent")
+    p.add_argument("--agent", required=True, help="agent1 .. agent5 (the paper's table)")
+    p.add_argument(
+        "--observation",
+        choices=["paper", "paper_code", "deployable"],
+        default=None,
+        help="observation (default: the preset's, paper); others train under <agent>-<observation>",
     )
     run_args(p)
     return parser

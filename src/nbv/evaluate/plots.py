@@ -82,3 +82,32 @@ def umap_embedding(
     ax.set_yticks([])
     ax.set_title(title, fontsize=9)
     _save(fig, path)
+
+
+def validation_curves(run: Path) -> Path | None:
+    """Validation mean confidence difference vs training steps for every agent of a run (as the
+    paper's figure); written to ``agents/validation.png``."""
+    import csv
+
+    files = sorted((run / "agents").glob("*/validation.csv"))
+    if not files:
+        return None
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    for f in files:
+        with f.open() as fh:
+            rows = list(csv.DictReader(fh))
+        ax.plot(
+            [int(r["step"]) for r in rows],
+            [float(r["mean_cdiff"]) for r in rows],
+            marker="o",
+            ms=3,
+            label=f.parent.name,
+        )
+    ax.set_xlabel("training steps")
+    ax.set_ylabel("validation mean C_diff")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    path = run / "agents" / "validation.png"
+    _save(fig, path)
+    return path

@@ -1,0 +1,1 @@
+"""SAC agents (stable-baselines3): training, validation, checkpoints with the replay buffer."""

@@ -1,0 +1,153 @@
+"""The next-best-view environment: API checkers, determinism, reward, observations, bad actions."""
+
+from __future__ import annotations
+
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from nbv.config import load_config
+from nbv.env import ENV_ID, NextBestViewEnv, compute_reward
+
+
+def make(fake_classifier, *overrides: str, preset: str = "tiny") -> NextBestViewEnv:
+    return NextBestViewEnv(load_config(preset, list(overrides)), classifier=fake_classifier)
+
+
+@pytest.mark.parametrize("observation", ["paper", "paper_code", "deployable"])
+@pytest.mark.parametrize("mode", ["objects", "robot"])
+def test_gymnasium_and_sb3_checkers_pass_without_warnings(fake_classifier, observation, mode):
+    from gymnasium.utils.env_checker import check_env as gym_check
+    from stable_baselines3.common.env_checker import check_env as sb3_check
+
+    env = make(fake_classifier, f"env.observation={observation}", f"scene.mode={mode}")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            gym_check(env, skip_render_check=True)
+            sb3_check(env, warn=True)
+    finally:
+        env.close()
+
+
+def test_registered_and_made_with_config_kwargs(fake_classifier):
+    env = gym.make(ENV_ID, config=load_config("tiny"), classifier=fake_classifier)
+    obs, info = env.reset(seed=0)
+    assert env.observation_space.contains(obs)
+    env.close()
+
+
+def test_reset_with_the_same_seed_gives_the_same_episode(fake_classifier):
+    env = make(fake_classifier, "scene.mode=robot")
+    rollouts = []
+    for _ in range(2):
+        obs, info = env.reset(seed=7)
+        seq = [obs]
+        for a in np.random.default_rng(1).uniform(-1, 1, (4, 7)):
+            obs, r, *_, info = env.step(a)
+            seq.append(np.append(obs, r))
+        rollouts.append(np.concatenate(seq))
+    assert np.array_equal(rollouts[0], rollouts[1])
+    obs2, _ = env.reset(seed=8)
+    assert not np.array_equal(obs2, rollouts[0][: len(obs2)])
+    env.close()
+
+
+def test_info_and_episode_structure(fake_classifier):
+    env = make(fake_classifier, "env.steps_per_episode=3", "scene.mode=objects")
+    _, info = env.reset(seed=0)
+    for key in (
+        "true_class",
+        "predicted_class",
+        "probabilities",
+        "cdiff",
+        "achieved_pose",
+        "position_error_m",
+        "visible_fraction",
+        "in_view",
+    ):
+        assert key in info
+    assert info["step"] == 0
+    rewards, truncs = [], []
+    for _ in range(3):
+        _, r, term, trunc, info = env.step(env.action_space.sample())
+        rewards.append(r)
+        truncs.append(trunc)
+        assert not term
+        assert set(info["reward_terms"]) == {"cdiff", "out_of_view", "unreachable"}
+    assert truncs == [False, False, True]
+    assert rewards[0] in (0.0, -10.0)  # released code: 0 on the first step (unless out of view)
+    # objects are cycled ascending
+    seen = [env.reset()[1]["true_class"] for _ in range(4)]
+    assert seen == [1, 2, 0, 1]
+    env.close()
+
+
+def test_confidence_threshold_terminates(fake_classifier):
+    env = make(fake_classifier, "env.confidence_threshold=0.0001", "scene.mode=objects")
+    env.reset(seed=0)
+    _, _, terminated, _, _ = env.step(np.zeros(7))
+    assert terminated
+    env.close()
+
+
+def test_bad_actions(fake_classifier):
+    env = make(fake_classifier, "scene.mode=objects")
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="NaN or inf"):
+        env.step(np.array([np.nan, 0, 0, 0, 0, 0, 1]))
+    with pytest.raises(ValueError, match="7 numbers"):
+        env.step(np.zeros(3))
+    _, _, _, _, info = env.step(np.array([5.0, -3, 0, 0, 0, 0, 1]))
+    assert info["action_clipped"] == 2
+    _, _, _, _, info = env.step(np.zeros(7))  # zero quaternion -> identity, no NaN
+    assert np.all(np.isfinite(info["achieved_pose"]))
+    env.close()
+
+
+def test_unreachable_pose_is_penalised_and_flagged(fake_classifier):
+    env = make(fake_classifier, "scene.mode=robot")
+    env.reset(seed=0)
+    # far corner of the box with the approach axis pointing back at the robot: not reachable
+    from nbv.geometry import axis_angle_to_quat
+
+    q = axis_angle_to_quat(np.array([0.0, 1.0, 0.0]), -np.pi / 2)
+    _, r, _, _, info = env.step(np.concatenate([[1.0, 1.0, 1.0], q]))
+    assert not info["reachable"]
+    assert r == env.cfg.env.unreachable_penalty
+    env.close()
+
+
+def test_deployable_observation_has_no_label(fake_classifier):
+    env = make(fake_classifier, "env.observation=deployable", "scene.mode=objects")
+    obs, info = env.reset(seed=0)
+    assert np.allclose(obs[7:], info["probabilities"], atol=1e-6)
+    assert obs.shape == (7 + env.n_classes,)
+    env.close()
+
+
+@pytest.mark.parametrize(
+    ("cdiff", "first", "in_view", "reachable", "expected"),
+    [
+        (0.5, False, True, True, 5.0),
+        (0.5, True, True, True, 0.0),
+        (-0.2, False, True, True, -2.0),
+        (0.5, False, False, True, -10.0),
+        (0.5, False, True, False, -10.0),
+    ],
+)
+def test_reward_table(cdiff, first, in_view, reachable, expected):
+    cfg = load_config("tiny").env
+    reward, terms = compute_reward(cdiff, first, in_view, reachable, cfg)
+    assert reward == pytest.approx(expected)
+    assert sum(terms.values()) == pytest.approx(reward)
+
+
+def test_delta_actions_move_relative(fake_classifier):
+    env = make(fake_classifier, "env.action_mode=delta", "scene.mode=objects")
+    _, info0 = env.reset(seed=0)
+    _, _, _, _, info1 = env.step(np.zeros(7))
+    assert np.allclose(info0["achieved_pose"], info1["achieved_pose"], atol=1e-9)
+    env.close()
