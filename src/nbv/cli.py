@@ -166,16 +166,17 @@ def cmd_classifier_evaluate(args: argparse.Namespace) -> None:
 
 def agent_config(cfg, agent: str, observation: str | None):  # type: ignore[no-untyped-def]
     """The run's config with an agent preset (and optionally another observation) on top."""
-    import dataclasses
-
     from nbv.agent.sac import check_agent_name
+    from nbv.config import ExperimentConfig, apply_overrides, from_dict, to_dict
     from nbv.run import overlay
 
     check_agent_name(agent)
     acfg = overlay(cfg, agent)
     name = agent
     if observation and observation != acfg.env.observation:
-        acfg = dataclasses.replace(acfg, env=dataclasses.replace(acfg.env, observation=observation))
+        acfg = from_dict(
+            ExperimentConfig, apply_overrides(to_dict(acfg), [f"env.observation={observation}"])
+        )
         name = f"{agent}-{observation}"
     return name, acfg
 

@@ -53,6 +53,11 @@ def atomic_save_npy(path: Path | str, array: np.ndarray) -> None:
         np.save(fh, array, allow_pickle=False)
 
 
+def atomic_save_npz(path: Path | str, arrays: dict[str, np.ndarray]) -> None:
+    with atomic_open(path, "wb") as fh:
+        np.savez(fh, allow_pickle=False, **arrays)
+
+
 def atomic_save_with(path: Path | str, writer: Callable[[Path], None]) -> None:
     """For libraries that insist on writing to a path themselves (torch, SB3, matplotlib)."""
     path = Path(path)

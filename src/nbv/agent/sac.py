@@ -23,7 +23,7 @@ import numpy as np
 
 from nbv.config import ExperimentConfig, save_config
 from nbv.errors import ConfigError, DataError
-from nbv.io import atomic_save_with, atomic_write_json, atomic_write_text
+from nbv.io import atomic_save_npz, atomic_save_with, atomic_write_json, atomic_write_text
 from nbv.seeding import make_rng
 
 
@@ -90,11 +90,7 @@ def validation_starts(cfg: ExperimentConfig, n_classes: int, path: Path) -> dict
     finally:
         env.close()
     out = {"object": np.array(objects), "pose": np.array(poses)}
-    with io.BytesIO() as buf:
-        np.savez(buf, **out)
-        from nbv.io import atomic_write_bytes
-
-        atomic_write_bytes(path, buf.getvalue())
+    atomic_save_npz(path, out)
     return out
 
 
@@ -157,7 +153,7 @@ def train_agent(
     state_path = ckpt / "state.json"
     state: dict[str, Any] = json.loads(state_path.read_text()) if state_path.exists() else {}
     rows: list[dict[str, Any]] = state.get("validation", [])
-    kwargs = dict(
+    kwargs: dict[str, Any] = dict(
         learning_rate=a.lr,
         buffer_size=a.buffer_size,
         learning_starts=learning_starts(cfg, n_classes),

@@ -27,7 +27,7 @@ import numpy as np
 
 from nbv.config import ExperimentConfig, to_dict
 from nbv.errors import ConfigError, DataError
-from nbv.io import atomic_save_npy, atomic_write_json, load_npy
+from nbv.io import atomic_save_npy, atomic_save_npz, atomic_write_json, load_npy
 from nbv.seeding import make_rng
 
 SPLITS = ("train", "val", "test")
@@ -150,11 +150,9 @@ def generate_chunk(cfg_dict: dict[str, Any], root: str, chunk: int) -> dict[str,
     for s, arr in imgs.items():
         atomic_save_npy(layout.images(s, chunk), arr)
     pose_ids = np.arange(first, first + count)
-    from nbv.io import atomic_open
-
-    with atomic_open(layout.meta(chunk)) as fh:
-        np.savez(
-            fh,
+    atomic_save_npz(
+        layout.meta(chunk),
+        dict(
             pose_id=np.repeat(pose_ids, n_cls),
             label=np.tile(np.arange(n_cls), count),
             commanded=np.repeat(commanded, n_cls, axis=0),
@@ -163,7 +161,8 @@ def generate_chunk(cfg_dict: dict[str, Any], root: str, chunk: int) -> dict[str,
             orientation_error_deg=np.repeat(rot_err, n_cls),
             visible_fraction=visible,
             stats=np.array([stats["unreachable"], stats["out_of_view"], stats["occluded"]]),
-        )
+        ),
+    )
     return stats
 
 
