@@ -10,12 +10,21 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import typing
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from nbv.errors import NbvError
 
 Handler = Callable[[argparse.Namespace], int | None]
+
+
+class _Parser(argparse.ArgumentParser):
+    """Usage errors as one line on stderr (``nbv: error: ...``, exit code 2), like every other
+    error the user can fix; the usage text stays available through ``--help``."""
+
+    def error(self, message: str) -> typing.NoReturn:
+        self.exit(2, f"nbv: error: {message} (see: {self.prog} --help)\n")
 
 
 def _config_args(p: argparse.ArgumentParser, default: str | None = "quick") -> None:
@@ -86,6 +95,8 @@ def cmd_scene_render(args: argparse.Namespace) -> None:
     cfg = _scene_config(args)
     if (args.pose is None) == (args.random is None):
         raise NbvError("scene render: give exactly one of --pose X Y Z QX QY QZ QW or --random N")
+    if args.random is not None and args.random < 1:
+        raise NbvError(f"--random: invalid value {args.random} (allowed: an integer >= 1)")
     out = Path(args.out)
     if out.suffix.lower() != ".png":
         raise NbvError(f"--out: invalid value {args.out!r} (allowed: a .png file name)")
@@ -108,7 +119,9 @@ def cmd_scene_render(args: argparse.Namespace) -> None:
 def cmd_scene_grid(args: argparse.Namespace) -> None:
     from nbv.sim.sheet import contact_sheet
 
-    cfg = _load(args)
+    if args.poses < 1:
+        raise NbvError(f"--poses: invalid value {args.poses} (allowed: an integer >= 1)")
+    cfg = _scene_config(args)  # validates --size as scene.camera.size_px
     path = contact_sheet(
         cfg.scene, Path(args.out), n_poses=args.poses, seed=args.seed, size_px=args.size
     )
@@ -164,44 +177,58 @@ def cmd_classifier_evaluate(args: argparse.Namespace) -> None:
     print(f"tables, confusion matrices and UMAP figures in {run / 'classifiers'}")
 
 
-def agent_config(cfg, agent: str, observation: str | None):  # type: ignore[no-untyped-def]
-    """The run's config with an agent preset (and optionally another observation) on top."""
-    from nbv.agent.sac import check_agent_name
-    from nbv.config import ExperimentConfig, apply_overrides, from_dict, to_dict
-    from nbv.run import overlay
-
-    check_agent_name(agent)
-    acfg = overlay(cfg, agent)
-    name = agent
-    if observation and observation != acfg.env.observation:
-        acfg = from_dict(
-            ExperimentConfig, apply_overrides(to_dict(acfg), [f"env.observation={observation}"])
-        )
-        name = f"{agent}-{observation}"
-    return name, acfg
-
-
 def cmd_agent_train(args: argparse.Namespace) -> None:
-    from nbv.agent.sac import agent_dir, train_agent
-    from nbv.study import record_time
+    from nbv.agent.sac import agent_dir
+    from nbv.study import train_agent
 
     run, cfg = _run(args)
-    name, acfg = agent_config(cfg, args.agent, args.observation)
-    import time
-
-    t0 = time.perf_counter()
-    summary = train_agent(acfg, run, name)
-    record_time(run, f"agent_{name}", time.perf_counter() - t0)
+    s = train_agent(cfg, run, args.agent, args.observation)
     print(
-        f"agent {name}: {summary['steps']} steps ({summary['steps_per_second_this_call']} steps/s this call), "
-        f"validation mean C_diff final {summary['final_validation_mean_cdiff']:+.3f}, best "
-        f"{summary['best_validation_mean_cdiff']:+.3f} -> {agent_dir(run, name)}"
+        f"agent {s['agent']}: {s['steps']} steps ({s['steps_per_second_this_call']} steps/s this call), "
+        f"validation mean C_diff final {s['final_validation_mean_cdiff']:+.3f}, best "
+        f"{s['best_validation_mean_cdiff']:+.3f} -> {agent_dir(run, s['agent'])}"
     )
+
+
+def cmd_evaluate(args: argparse.Namespace) -> None:
+    from nbv.study import evaluate_agent
+
+    run, cfg = _run(args)
+    s = evaluate_agent(cfg, run, args.agent)
+    print(
+        f"{'policy':<12} {'C_diff':>7} {'acc start':>9} {'acc fused':>9} {'acc conf.':>9} {'acc best(oracle)':>16}"
+    )
+    for p, h in s["policies"].items():
+        print(
+            f"{p:<12} {h['c_diff']['best']:>+7.3f} {100 * h['accuracy_start_view']:>8.1f}% {100 * h['accuracy_fused']:>8.1f}% "
+            f"{100 * h['accuracy_most_confident']:>8.1f}% {100 * h['accuracy_best_pose_oracle']:>15.1f}%"
+        )
+    print(f"per-step tables, metrics and figures in {run / 'eval' / s['agent']}")
+
+
+def cmd_report(args: argparse.Namespace) -> None:
+    from nbv.study import write_report
+
+    run, _ = _run(args)
+    md, page = write_report(run)
+    print(f"wrote {md} and {page}")
+
+
+def cmd_reproduce(args: argparse.Namespace) -> None:
+    from nbv.run import open_run
+    from nbv.study import reproduce
+
+    run_dir = Path(args.run or f"runs/{Path(args.preset).stem}")
+    run, cfg = open_run(
+        run_dir, None if (run_dir / "config.yaml").exists() else args.preset, args.overrides
+    )
+    md, page = reproduce(cfg, run)
+    print(f"study finished: {md} and {page}")
 
 
 # ----------------------------------------------------------------------------- parser
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="nbv", description=__doc__.splitlines()[0] if __doc__ else None
     )
     parser.add_argument("--version", action="store_true", help="print the version and exit")
@@ -295,6 +322,28 @@ def build_parser() -> argparse.ArgumentParser:
         help="observation (default: the preset's, paper); others train under <agent>-<observation>",
     )
     run_args(p)
+
+    p = sub.add_parser(
+        "evaluate", help="evaluate an agent and the baselines on the same start poses"
+    )
+    p.set_defaults(handler=cmd_evaluate)
+    p.add_argument("--agent", required=True, help="agent1 .. agent5, or e.g. agent4-deployable")
+    run_args(p)
+
+    p = sub.add_parser("report", help="write report.md and report.html of a run")
+    p.set_defaults(handler=cmd_report)
+    run_args(p)
+
+    p = sub.add_parser(
+        "reproduce",
+        help="the whole study, resumable: image sets, classifiers, agents, evaluation, report",
+    )
+    p.set_defaults(handler=cmd_reproduce)
+    p.add_argument(
+        "--preset", default="quick", help="tiny | quick | paper | a YAML file (default: quick)"
+    )
+    p.add_argument("--run", default=None, help="run folder (default: runs/<preset>)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     return parser
 
 

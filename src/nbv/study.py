@@ -189,3 +189,233 @@ def accuracy_markdown(results: dict[str, Any]) -> str:
             cells.append(f"{e['accuracy']:.2f} ({e['paper']:.2f})" if e else "-")
         lines.append(f"| {MODEL_LABELS[model]} | {cells[0]} | {cells[1]} |")
     return "\n".join(lines) + "\n"
+
+
+# ----------------------------------------------------------------------------- agents, evaluation
+def agent_config(
+    cfg: ExperimentConfig, agent: str, observation: str | None = None
+) -> tuple[str, ExperimentConfig]:
+    """The run's config with an agent preset (agent1..agent5) on top, optionally with another
+    observation; returns the agent's folder name (``agent4`` or ``agent4-deployable``)."""
+    from nbv.agent.sac import check_agent_name
+    from nbv.config import apply_overrides, from_dict, to_dict
+    from nbv.run import overlay
+
+    base, _, suffix = agent.partition("-")
+    check_agent_name(base)
+    observation = observation or suffix or None
+    acfg = overlay(cfg, base)
+    name = base
+    if observation and observation != acfg.env.observation:
+        acfg = from_dict(
+            ExperimentConfig, apply_overrides(to_dict(acfg), [f"env.observation={observation}"])
+        )
+        name = f"{base}-{observation}"
+    return name, acfg
+
+
+def train_agent(
+    cfg: ExperimentConfig, run: Path, agent: str, observation: str | None = None
+) -> dict[str, Any]:
+    from nbv.agent.sac import train_agent as _train
+
+    name, acfg = agent_config(cfg, agent, observation)
+    t0 = time.perf_counter()
+    summary = _train(acfg, run, name, log=log)
+    record_time(run, f"agent_{name}", time.perf_counter() - t0)
+    return summary
+
+
+def evaluate_agent(cfg: ExperimentConfig, run: Path, agent: str) -> dict[str, Any]:
+    """The agent and every baseline on the same saved start poses: ``eval/<agent>/<policy>/``
+    (steps.csv, metrics.json), figures and ``eval/<agent>/summary.json``."""
+    from tqdm import tqdm
+
+    from nbv.agent.sac import agent_dir, validation_starts
+    from nbv.config import apply_overrides, from_dict, to_dict
+    from nbv.env import NextBestViewEnv
+    from nbv.evaluate import plots
+    from nbv.evaluate.metrics import evaluate_episodes, to_episodes
+    from nbv.evaluate.rollout import rollout
+    from nbv.io import read_json
+    from nbv.policies import BASELINES, DESCRIPTIONS
+
+    name, acfg = agent_config(cfg, agent)
+    # the paper's evaluation: fixed-length episodes, no stopping rule
+    acfg = from_dict(
+        ExperimentConfig, apply_overrides(to_dict(acfg), ["env.confidence_threshold=0.0"])
+    )
+    out = run / "eval" / name
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    env = NextBestViewEnv(acfg, run=run)
+    e = acfg.eval
+    try:
+        eval_cfg = from_dict(
+            ExperimentConfig,
+            apply_overrides(
+                to_dict(acfg),
+                [
+                    f"agent.val_episodes_per_object={e.episodes_per_object}",
+                    f"seed={acfg.seed + 7919}",
+                ],
+            ),
+        )
+        starts = validation_starts(eval_cfg, env.n_classes, out / "starts.npz")
+        results: dict[str, Any] = {}
+        for policy_name in e.policies:
+            pdir = out / policy_name
+            if (pdir / "metrics.json").exists():
+                results[policy_name] = read_json(pdir / "metrics.json", "evaluation metrics")
+                continue
+            if policy_name == "agent":
+                from stable_baselines3 import SAC
+
+                best = agent_dir(run, name) / "best_model.zip"
+                if not best.exists():
+                    raise DataError(
+                        f"agent {name!r} is not trained in {str(run)!r}: run `nbv agent train --agent {agent} --run {run}` first"
+                    )
+                policy: Any = SAC.load(best, device=acfg.agent.device)
+            elif policy_name in BASELINES:
+                policy = BASELINES[policy_name](
+                    env, seed=acfg.seed, candidates=e.greedy_candidates, steps=e.steps
+                )
+            else:
+                raise ConfigError(
+                    f"eval.policies: invalid value {policy_name!r} (allowed: agent, {', '.join(BASELINES)})"
+                )
+            bar = tqdm(
+                total=len(starts["object"]),
+                desc=f"eval {name}/{policy_name}",
+                unit="episode",
+                disable=None,
+            )
+            rows = rollout(policy, env, starts, e.steps, policy_name, progress=bar.update)
+            bar.close()
+            _write_rows(pdir / "steps.csv", rows)
+            table = {k: np.array([r[k] for r in rows]) for k in rows[0]}
+            metrics = evaluate_episodes(to_episodes(table), env.n_classes)
+            metrics["description"] = DESCRIPTIONS.get(policy_name, policy_name)
+            atomic_write_json(pdir / "metrics.json", metrics)
+            results[policy_name] = metrics
+    finally:
+        env.close()
+    names = env.scene.object_set.names
+    plots.accuracy_vs_views(
+        {p: m["accuracy_vs_views"] for p, m in results.items()},
+        out / "accuracy_vs_views.png",
+        f"{name}: accuracy after k views ({cfg.name})",
+    )
+    if "agent" in results:
+        cm = np.array(results["agent"]["confusion_best_pose_oracle"])
+        plots.confusion(
+            cm,
+            names,
+            out / "agent_best_pose_confusion.png",
+            f"{name}: best pose (label-chosen, oracle)",
+        )
+        _best_pose_umap(
+            out / "agent" / "steps.csv",
+            names,
+            out / "agent_best_pose_umap.png",
+            f"{name}: best-pose outputs",
+            cfg.seed,
+        )
+    summary = {
+        "agent": name,
+        "preset": cfg.name,
+        "mode": acfg.scene.mode,
+        "classifier": acfg.env.classifier,
+        "observation": acfg.env.observation,
+        "episodes_per_object": e.episodes_per_object,
+        "steps": e.steps,
+        "policies": {p: _headline(m) for p, m in results.items()},
+    }
+    atomic_write_json(out / "summary.json", summary)
+    record_time(run, f"eval_{name}", time.perf_counter() - t0)
+    return summary
+
+
+def _headline(m: dict[str, Any]) -> dict[str, Any]:
+    av = m["accuracy_vs_views"]
+    return {
+        "description": m.get("description", ""),
+        "c_diff": m["c_diff"]["mean"],
+        "conf_true": m["conf_true"]["mean"],
+        "accuracy_start_view": m["accuracy_start_view"],
+        "accuracy_best_pose_oracle": m["accuracy_best_pose_oracle"],
+        "accuracy_most_confident": av["most_confident"][-1],
+        "accuracy_fused": av["fused"][-1],
+    }
+
+
+def _write_rows(path: Path, rows: list[dict[str, Any]]) -> None:
+    import csv
+    import io
+
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=list(rows[0]))
+    w.writeheader()
+    w.writerows(rows)
+    atomic_write_text(path, buf.getvalue())
+
+
+def read_steps(path: Path) -> dict[str, np.ndarray]:
+    import csv
+
+    with path.open() as fh:
+        rows = list(csv.DictReader(fh))
+    if not rows:
+        raise DataError(f"{path} is empty; delete it and rerun the evaluation")
+    out: dict[str, np.ndarray] = {}
+    for k in rows[0]:
+        vals = [r[k] for r in rows]
+        try:
+            out[k] = np.array(
+                [float(v) if v not in ("True", "False") else v == "True" for v in vals]
+            )
+        except ValueError:
+            out[k] = np.array(vals)
+    return out
+
+
+def _best_pose_umap(
+    steps_csv: Path, names: tuple[str, ...], path: Path, title: str, seed: int
+) -> None:
+    from nbv.evaluate import plots
+    from nbv.evaluate.metrics import to_episodes
+
+    ep = to_episodes(read_steps(steps_csv))
+    best = np.argmax(ep.c_diff, axis=1)
+    probs = ep.probs[np.arange(len(best)), best]
+    plots.umap_embedding(probs, ep.true, list(names), path, title, seed=seed)
+
+
+# ----------------------------------------------------------------------------- report, reproduce
+def write_report(run: Path) -> tuple[Path, Path]:
+    from nbv.evaluate.report import write_report as _write
+
+    return _write(run)
+
+
+def reproduce(cfg: ExperimentConfig, run: Path) -> tuple[Path, Path]:
+    """The whole study in one resumable run folder: image sets -> the three classifiers ->
+    their evaluation -> the agents -> evaluation with baselines -> report. Each stage resumes
+    where it stopped, so the same command after a crash finishes the study."""
+    t0 = time.perf_counter()
+    log(f"[reproduce] preset {cfg.name}: image sets")
+    generate_dataset(cfg, run)
+    for model in MODEL_TRAIN_SET:
+        log(f"[reproduce] classifier {MODEL_LABELS[model]}")
+        train_model(cfg, run, model)
+    evaluate_classifiers(cfg, run)
+    for agent in cfg.reproduce.agents:
+        log(f"[reproduce] agent {agent}")
+        train_agent(cfg, run, agent)
+    for agent in cfg.reproduce.agents:
+        log(f"[reproduce] evaluation of {agent} and the baselines")
+        evaluate_agent(cfg, run, agent)
+    paths = write_report(run)
+    log(f"[reproduce] done in {time.perf_counter() - t0:.0f} s (this call)")
+    return paths

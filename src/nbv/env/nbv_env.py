@@ -168,6 +168,10 @@ class NextBestViewEnv(gym.Env):
         )
 
     @property
+    def true_class(self) -> int:
+        return self._object
+
+    @property
     def cdiff(self) -> float:
         return float(confidence_difference(self._probs, self._object))
 

@@ -111,3 +111,25 @@ def validation_curves(run: Path) -> Path | None:
     path = run / "agents" / "validation.png"
     _save(fig, path)
     return path
+
+
+def accuracy_vs_views(curves: dict[str, dict[str, list[float]]], path: Path, title: str) -> None:
+    """Accuracy after k views for every policy: label-free decisions solid (fused) and dashed
+    (most confident view), the label-chosen best pose (oracle) dotted."""
+    plt = _plt()
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.6), sharey=True)
+    styles = {
+        "fused": "fused probabilities (label-free)",
+        "most_confident": "most confident view (label-free)",
+        "oracle_best": "best pose by C_diff (oracle: uses the label)",
+    }
+    for ax, (rule, label) in zip(axes, styles.items(), strict=True):
+        for policy, c in curves.items():
+            ax.plot(range(len(c[rule])), [100 * v for v in c[rule]], marker="o", ms=3, label=policy)
+        ax.set_title(label, fontsize=9)
+        ax.set_xlabel("views after the start (k)")
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("accuracy (%)")
+    axes[-1].legend(fontsize=7)
+    fig.suptitle(title, fontsize=10)
+    _save(fig, path)

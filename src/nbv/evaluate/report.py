@@ -1,0 +1,195 @@
+"""``report.md`` and a self-contained ``report.html`` of a run: the paper's three tables with our
+numbers beside the paper's, the label-free decision table, all figures, wall times, the machine."""
+
+from __future__ import annotations
+
+import base64
+import html
+import json
+import platform
+import re
+from pathlib import Path
+from typing import Any
+
+from nbv.io import atomic_write_text
+
+#: The paper's evaluation of agent 5 (robot mode, M_pre(S_robot), 10 steps), true-class confidence.
+PAPER_EVAL = {
+    "start": 0.53,
+    "first": 0.64,
+    "first_change": 0.11,
+    "best": 0.72,
+    "best_change": 0.19,
+    "steps_to_best": 4.28,
+}
+PAPER_ACCURACY_BEST = 96.33
+PAPER_ACCURACY_SINGLE = 55.11
+
+
+def machine() -> dict[str, Any]:
+    import os
+
+    import torch
+
+    info = {
+        "platform": platform.platform(),
+        "processor": platform.processor() or platform.machine(),
+        "cpu_cores": os.cpu_count(),
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
+    }
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                info["processor"] = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return info
+
+
+def _load(path: Path) -> Any:
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def _pct(v: float | None) -> str:
+    return "-" if v is None else f"{100 * v:.1f}"
+
+
+def build_markdown(run: Path) -> str:
+    cfg_text = (run / "config.yaml").read_text() if (run / "config.yaml").exists() else ""
+    preset = re.search(r"^name: (.*)$", cfg_text, re.M)
+    name = preset.group(1) if preset else run.name
+    out = [f"# nbv report: `{name}` ({run})", ""]
+    out += [
+        f"Preset `{name}`. Numbers from a reduced preset (quick, tiny) are not the paper's scale; the paper's "
+        "numbers are in brackets or in their own column. Which observation each agent used, and whether a "
+        "number needs the true label, is stated with it.",
+        "",
+    ]
+    acc = run / "classifiers" / "accuracy.md"
+    out += ["## 1. Classifiers (paper Table I)", ""]
+    if acc.exists():
+        out += [acc.read_text().strip(), ""]
+        for model in ("objects", "robot", "robot_pre"):
+            for s in ("objects", "robot"):
+                for kind in ("confusion", "umap"):
+                    p = run / "classifiers" / model / f"test_{s}_{kind}.png"
+                    if p.exists():
+                        out.append(f"![{model} on {s}: {kind}]({p.relative_to(run)})")
+        out.append("")
+    else:
+        out += ["(no classifier evaluated yet)", ""]
+
+    out += ["## 2. Agents (paper Table II)", ""]
+    agents = sorted((run / "agents").glob("*/training.json"))
+    if agents:
+        out += [
+            "| agent | classifier | mode | steps/episode | observation | steps trained | steps/s | validation mean C_diff (final / best) |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        for f in agents:
+            t = _load(f)
+            out.append(
+                f"| {t['agent']} | {t['classifier']} | {t['mode']} | {t['steps_per_episode']} | {t['observation']} | "
+                f"{t['steps']} | {t['steps_per_second_this_call']} | {t['final_validation_mean_cdiff']:+.3f} / {t['best_validation_mean_cdiff']:+.3f} |"
+            )
+        out += ["", "The paper trained each agent for 900,000 steps.", ""]
+        if (run / "agents" / "validation.png").exists():
+            out += ["![validation curves](agents/validation.png)", ""]
+    else:
+        out += ["(no agent trained yet)", ""]
+
+    out += ["## 3. Evaluation (paper Table III: agent 5, robot mode, true-class confidence)", ""]
+    for summary_path in sorted((run / "eval").glob("*/summary.json")):
+        s = _load(summary_path)
+        agent = s["agent"]
+        m = _load(run / "eval" / agent / "agent" / "metrics.json")
+        out += [
+            f"### {agent} ({s['mode']} mode, classifier {s['classifier']}, observation `{s['observation']}`, "
+            f"{s['episodes_per_object']} start poses per object, {s['steps']} actions)",
+            "",
+        ]
+        if m:
+            ours = m["conf_true"]["mean"]
+            cd = m["c_diff"]["mean"]
+            out += [
+                "| | start | first pose (change) | best pose (change) | steps to best |",
+                "|---|---|---|---|---|",
+                f"| paper, agent 5, true-class confidence | {PAPER_EVAL['start']:.2f} | {PAPER_EVAL['first']:.2f} (+{PAPER_EVAL['first_change']:.2f}) | "
+                f"{PAPER_EVAL['best']:.2f} (+{PAPER_EVAL['best_change']:.2f}) | {PAPER_EVAL['steps_to_best']:.2f} |",
+                f"| ours, true-class confidence | {ours['start']:.2f} | {ours['first']:.2f} ({ours['first_change']:+.2f}) | "
+                f"{ours['best']:.2f} ({ours['best_change']:+.2f}) | {ours['steps_to_best']:.2f} |",
+                f"| ours, confidence difference | {cd['start']:.2f} | {cd['first']:.2f} ({cd['first_change']:+.2f}) | "
+                f"{cd['best']:.2f} ({cd['best_change']:+.2f}) | {cd['steps_to_best']:.2f} |",
+                "",
+                f"Best-pose accuracy (pose chosen with the label, an oracle): ours {_pct(m['accuracy_best_pose_oracle'])} % "
+                f"(paper {PAPER_ACCURACY_BEST} %); a single start view: ours {_pct(m['accuracy_start_view'])} % "
+                f"(paper, single random views: {PAPER_ACCURACY_SINGLE} %).",
+                "",
+            ]
+        out += [
+            "Decisions after all views, for every policy on the same start poses. Only the first two columns "
+            "are decisions a deployed system could make (no label).",
+            "",
+            "| policy | what it knows | fused probabilities | most confident view | start view only | best pose by C_diff (oracle) | mean best C_diff |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for p, h in s["policies"].items():
+            out.append(
+                f"| {p} | {h['description']} | {_pct(h['accuracy_fused'])} | {_pct(h['accuracy_most_confident'])} | "
+                f"{_pct(h['accuracy_start_view'])} | {_pct(h['accuracy_best_pose_oracle'])} | {h['c_diff']['best']:+.3f} |"
+            )
+        out.append("")
+        for fig in (
+            "accuracy_vs_views.png",
+            "agent_best_pose_confusion.png",
+            "agent_best_pose_umap.png",
+        ):
+            if (run / "eval" / agent / fig).exists():
+                out.append(f"![{agent} {fig}](eval/{agent}/{fig})")
+        out += ["", "One seed: no confidence intervals (run several seeds to get them).", ""]
+
+    out += ["## 4. Wall time per stage", ""]
+    timings = _load(run / "timings.json") or {}
+    if timings:
+        out += ["| stage | seconds |", "|---|---|"] + [
+            f"| {k} | {v:.1f} |" for k, v in timings.items()
+        ]
+        out += [f"| **total** | **{sum(timings.values()):.1f}** |", ""]
+    mach = machine()
+    out += ["## 5. Machine", "", *[f"- {k}: {v}" for k, v in mach.items()], ""]
+    return "\n".join(out) + "\n"
+
+
+def markdown_to_html(md: str, run: Path) -> str:
+    """HTML (Python-Markdown, tables extension) with every figure embedded as base64, so the file
+    stands alone."""
+    import markdown
+
+    body = markdown.markdown(md, extensions=["tables"])
+
+    def embed(m: re.Match[str]) -> str:
+        path = run / html.unescape(m.group(1))
+        if not path.exists():
+            return m.group(0)
+        return f'src="data:image/png;base64,{base64.b64encode(path.read_bytes()).decode()}"'
+
+    body = re.sub(r'src="([^"]+\.png)"', embed, body)
+    style = (
+        "body{font-family:system-ui,sans-serif;max-width:1100px;margin:2em auto;padding:0 1em;color:#222}"
+        "table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #ccc;padding:4px 8px;font-size:14px}"
+        "th{background:#f3f3f3}img{max-width:100%}"
+    )
+    return (
+        f"<!doctype html><html><head><meta charset='utf-8'><title>nbv report</title><style>{style}</style>"
+        f"</head><body>{body}</body></html>\n"
+    )
+
+
+def write_report(run: Path) -> tuple[Path, Path]:
+    md = build_markdown(run)
+    atomic_write_text(run / "report.md", md)
+    atomic_write_text(run / "report.html", markdown_to_html(md, run))
+    return run / "report.md", run / "report.html"

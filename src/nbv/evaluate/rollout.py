@@ -1,0 +1,70 @@
+"""The one episode loop outside SB3: a policy from saved start poses, every step recorded."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, Protocol
+
+import numpy as np
+
+
+class Policy(Protocol):
+    def predict(self, obs: np.ndarray, deterministic: bool = True) -> tuple[np.ndarray, Any]: ...
+
+
+POSE_COLUMNS = ("x", "y", "z", "qx", "qy", "qz", "qw")
+
+
+def rollout(
+    policy: Policy,
+    env: Any,
+    starts: dict[str, np.ndarray],
+    steps: int,
+    name: str,
+    progress: Callable[[int], None] | None = None,
+) -> list[dict[str, Any]]:
+    """Run ``policy`` from each saved start (object, pose) for ``steps`` actions.
+
+    One row per step, step 0 = the start pose, with the label-free quantities (predicted class,
+    max probability, all probabilities) and the label-based ones (true-class confidence, C_diff),
+    so every table can be recomputed from the rows.
+    """
+    rows: list[dict[str, Any]] = []
+    episode_of_object: dict[int, int] = {}
+    for obj, pose in zip(starts["object"], starts["pose"], strict=True):
+        obj = int(obj)
+        episode = episode_of_object.get(obj, 0)
+        episode_of_object[obj] = episode + 1
+        obs, info = env.reset(options={"object": obj, "pose": pose})
+        if hasattr(policy, "reset"):
+            policy.reset(info)
+        rows.append(_row(name, obj, episode, 0, info))
+        for t in range(1, steps + 1):
+            action, _ = policy.predict(obs, deterministic=True)
+            obs, _, terminated, _, info = env.step(action)
+            rows.append(_row(name, obj, episode, t, info))
+            if terminated:
+                break
+        if progress:
+            progress(1)
+    return rows
+
+
+def _row(policy: str, obj: int, episode: int, step: int, info: dict[str, Any]) -> dict[str, Any]:
+    probs = np.asarray(info["probabilities"], dtype=np.float64)
+    row: dict[str, Any] = {
+        "policy": policy,
+        "object": obj,
+        "episode": episode,
+        "step": step,
+        "true_class": int(info["true_class"]),
+        "predicted_class": int(info["predicted_class"]),
+        "conf_true": float(info["conf_true"]),
+        "c_diff": float(info["cdiff"]),
+        "max_prob": float(probs.max()),
+        "reachable": bool(info["reachable"]),
+        "in_view": bool(info["in_view"]),
+    }
+    row.update({c: float(v) for c, v in zip(POSE_COLUMNS, info["achieved_pose"], strict=True)})
+    row.update({f"p{k}": float(p) for k, p in enumerate(probs)})
+    return row

@@ -1,0 +1,123 @@
+"""Baseline policies with the same ``predict(obs, deterministic)`` interface as an SB3 model.
+
+Each gets the evaluation env (``NextBestViewEnv``) so it can turn poses into actions; ``greedy`` and
+``oracle`` also look ahead with the simulator (they render candidate poses), and ``oracle`` uses the
+true label to choose: it is an upper bound, not a deployable policy.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from nbv.classifier.metrics import confidence_difference
+from nbv.geometry import axis_angle_to_quat, normalize_quat, quat_multiply
+
+#: What each baseline knows (shown in the report next to its numbers).
+DESCRIPTIONS = {
+    "agent": "the learned SAC policy",
+    "start_only": "stays at the start pose (one view, repeated)",
+    "random": "uniformly random poses",
+    "sweep": "a fixed sweep: the start pose turned about the vertical axis in equal steps",
+    "greedy": "greedy one-step look-ahead over K rendered candidates, most confident view (uses the simulator)",
+    "oracle": "best of K rendered candidates by the true-class confidence difference (uses the simulator and the label)",
+}
+
+
+def pose_to_action(env: Any, pose: np.ndarray) -> np.ndarray:
+    """The absolute-mode action that commands ``pose`` (inverse of ``action_to_pose``)."""
+    lo, hi = env.scene.box_lo_m, env.scene.box_hi_m
+    pos = np.clip(2.0 * (np.asarray(pose[:3]) - lo) / (hi - lo) - 1.0, -1.0, 1.0)
+    return np.concatenate([pos, normalize_quat(pose[3:7])]).astype(np.float32)
+
+
+class Baseline:
+    """Base class: ``reset(info)`` at the start of each episode, then ``predict`` per step."""
+
+    name = "baseline"
+
+    def __init__(self, env: Any, seed: int = 0, candidates: int = 8, steps: int = 10) -> None:
+        if env.cfg.env.action_mode != "absolute":
+            raise ValueError("baselines command absolute poses (env.action_mode=absolute)")
+        self.env = env
+        self.rng = np.random.default_rng(seed)
+        self.candidates = candidates
+        self.steps = steps
+        self.start_pose = np.zeros(7)
+        self.t = 0
+
+    def reset(self, info: dict[str, Any]) -> None:
+        self.start_pose = np.asarray(info["achieved_pose"], dtype=np.float64)
+        self.t = 0
+
+    def predict(self, obs: np.ndarray, deterministic: bool = True) -> tuple[np.ndarray, None]:
+        self.t += 1
+        return self.next_action(), None
+
+    def next_action(self) -> np.ndarray:
+        raise NotImplementedError
+
+
+class StartOnly(Baseline):
+    name = "start_only"
+
+    def next_action(self) -> np.ndarray:
+        return pose_to_action(self.env, self.start_pose)
+
+
+class RandomViews(Baseline):
+    name = "random"
+
+    def next_action(self) -> np.ndarray:
+        return self.rng.uniform(-1.0, 1.0, 7).astype(np.float32)
+
+
+class Sweep(Baseline):
+    name = "sweep"
+
+    def next_action(self) -> np.ndarray:
+        turn = axis_angle_to_quat(
+            np.array([0.0, 0.0, 1.0]), 2.0 * np.pi * self.t / (self.steps + 1)
+        )
+        pose = np.concatenate([self.start_pose[:3], quat_multiply(turn, self.start_pose[3:7])])
+        return pose_to_action(self.env, pose)
+
+
+class _LookAhead(Baseline):
+    """Render K random candidate poses with the simulator and pick one by ``score``."""
+
+    def score(self, probs: np.ndarray) -> float:
+        raise NotImplementedError
+
+    def next_action(self) -> np.ndarray:
+        env = self.env
+        actions = self.rng.uniform(-1.0, 1.0, (self.candidates, 7)).astype(np.float32)
+        best, best_score = actions[0], -np.inf
+        for a in actions:
+            view = env.scene.view(env.action_to_pose(a.astype(np.float64)), visibility=False)
+            if not (view.pose.reachable and view.in_view):
+                continue
+            s = self.score(env.classifier.predict_proba(view.image[None])[0])
+            if s > best_score:
+                best, best_score = a, s
+        return best
+
+
+class Greedy(_LookAhead):
+    name = "greedy"
+
+    def score(self, probs: np.ndarray) -> float:
+        return float(np.max(probs))
+
+
+class Oracle(_LookAhead):
+    name = "oracle"
+
+    def score(self, probs: np.ndarray) -> float:
+        return float(confidence_difference(probs, self.env.true_class))
+
+
+BASELINES: dict[str, type[Baseline]] = {
+    cls.name: cls for cls in (StartOnly, RandomViews, Sweep, Greedy, Oracle)
+}
