@@ -80,7 +80,19 @@ def build_markdown(run: Path) -> str:
                         out.append(f"![{model} on {s}: {kind}]({p.relative_to(run)})")
         out.append("")
     else:
-        out += ["(no classifier evaluated yet)", ""]
+        from nbv.study import MODEL_LABELS, PAPER_ACCURACY
+
+        out += [
+            "No classifier evaluated yet (`nbv classifier evaluate`); the paper's accuracy (%):",
+            "",
+            "| model | object-only set (S_objects) | robot set (S_robot) |",
+            "|---|---|---|",
+        ]
+        out += [
+            f"| {MODEL_LABELS[m]} | {v['objects']:.2f} | {v['robot']:.2f} |"
+            for m, v in PAPER_ACCURACY.items()
+        ]
+        out.append("")
 
     out += ["## 2. Agents (paper Table II)", ""]
     agents = sorted((run / "agents").glob("*/training.json"))
