@@ -226,11 +226,25 @@ def cmd_reproduce(args: argparse.Namespace) -> None:
     print(f"study finished: {md} and {page}")
 
 
+def cmd_bench(args: argparse.Namespace) -> None:
+    from nbv.bench.harness import run_bench
+    from nbv.io import atomic_write_json
+
+    result = run_bench(
+        args.config or "quick",
+        quick=args.quick,
+        run=Path(args.run) if args.run else None,
+        log=lambda m: print(m, file=sys.stderr),
+    )
+    if args.json:
+        atomic_write_json(args.json, result)
+        print(f"wrote {args.json}", file=sys.stderr)
+    print(json.dumps(result["targets"], indent=2))
+
+
 # ----------------------------------------------------------------------------- parser
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(
-        prog="nbv", description=__doc__.splitlines()[0] if __doc__ else None
-    )
+    parser = _Parser(prog="nbv", description=__doc__.splitlines()[0] if __doc__ else None)
     parser.add_argument("--version", action="store_true", help="print the version and exit")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
@@ -333,6 +347,21 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("report", help="write report.md and report.html of a run")
     p.set_defaults(handler=cmd_report)
     run_args(p)
+
+    p = sub.add_parser(
+        "bench", help="benchmark every part of a step; targets as measured ratios (JSON)"
+    )
+    p.set_defaults(handler=cmd_bench, overrides=[])
+    p.add_argument("--json", default=None, help="write the full results to this file")
+    p.add_argument(
+        "--quick", action="store_true", help="few repeats: checks the harness, not a measurement"
+    )
+    p.add_argument("--config", default=None, help="preset or YAML (default: quick)")
+    p.add_argument(
+        "--run",
+        default=None,
+        help="a run with a trained M(S_objects): real classifier + agreement check",
+    )
 
     p = sub.add_parser(
         "reproduce",

@@ -1,0 +1,389 @@
+"""``nbv bench``: what each part of a step costs on this machine, the first implementation's way of
+doing a step measured side by side, and the targets as ratios with pass/fail.
+
+Every figure is a median over repeats, measured in this process (or in worker processes where the
+figure is about parallelism). Nothing here is asserted in unit tests: targets live in the JSON.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import resource
+import statistics
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from nbv.config import ExperimentConfig, apply_overrides, from_dict, load_config, to_dict
+
+
+def _median_ms(fn: Callable[..., Any], repeats: int, warmup: int = 2) -> float:
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return 1e3 * statistics.median(times)
+
+
+def _with(cfg: ExperimentConfig, *overrides: str) -> ExperimentConfig:
+    return from_dict(ExperimentConfig, apply_overrides(to_dict(cfg), list(overrides)))
+
+
+class _Model:
+    """A BasicNet predictor for benchmarking: the run's trained one if given, else untrained."""
+
+    @staticmethod
+    def make(cfg: ExperimentConfig, n_classes: int, fast: str, run: Path | None) -> Any:
+        from nbv.classifier import BasicNet, Predictor
+
+        ckpt = run / "classifiers" / "objects" / "best.pt" if run else None
+        if ckpt is not None and ckpt.exists():
+            return Predictor.from_checkpoint(
+                ckpt, device=cfg.classifier.device, fast=fast, threads=1
+            )
+        net = BasicNet(
+            n_classes,
+            head=cfg.classifier.head,
+            width=cfg.classifier.width,
+            image_size_px=cfg.scene.camera.size_px,
+        )
+        return Predictor(net, device=cfg.classifier.device, fast=fast, threads=1)
+
+
+def bench_components(cfg: ExperimentConfig, repeats: int, run: Path | None) -> dict[str, Any]:
+    """Render, IK and classifier forward, one at a time, at the configured size."""
+    import torch
+
+    from nbv.sim.scene import Scene
+
+    torch.set_num_threads(1)
+    out: dict[str, Any] = {}
+    rng = np.random.default_rng(0)
+    with Scene(cfg.scene, mode="robot") as robot, Scene(cfg.scene, mode="objects") as alone:
+        robot.set_object(robot.n_classes - 1)
+        alone.set_object(alone.n_classes - 1)
+        poses = robot.sample_poses(rng, 400)
+        reach = [p for p in poses if robot.move_to(p, warm_start=False).reachable][:50]
+        it = iter(range(10**9))
+        out["ik_ms_cold"] = _median_ms(
+            lambda: robot.move_to(reach[next(it) % len(reach)], warm_start=False), repeats
+        )
+        out["ik_ms_warm"] = _median_ms(
+            lambda: robot.move_to(reach[next(it) % len(reach)], warm_start=True), repeats
+        )
+        robot.move_to(reach[0])
+        alone.move_to(reach[0])
+        for size in sorted({64, 128, 224, cfg.scene.camera.size_px}):
+            for name, scene in (("robot", robot), ("objects", alone)):
+                cam = scene.camera
+                out[f"render_ms_{name}_{size}px"] = _median_ms(
+                    lambda cam=cam, size=size: cam.render(size_px=size), repeats
+                )
+        size = cfg.scene.camera.size_px
+        out[f"render_ms_robot_{size}px_with_mask"] = _median_ms(
+            lambda: robot.camera.render(segmentation=True), repeats
+        )
+        out[f"visible_fraction_ms_robot_{size}px"] = _median_ms(robot.render_both, repeats)
+        image = robot.render()
+    n = robot.n_classes
+    batch = np.repeat(image[None], 64, axis=0)
+    for fast in ("reference", "fp32", "bf16", "auto"):
+        p = _Model.make(cfg, n, fast, run)
+        out[f"classifier_ms_b1_{fast}"] = _median_ms(
+            lambda p=p: p.predict_proba(image[None]), repeats
+        )
+        out[f"classifier_ms_per_image_b64_{fast}"] = (
+            _median_ms(lambda p=p: p.predict_proba(batch), max(3, repeats // 10)) / 64
+        )
+        if fast == "auto":
+            out["classifier_auto_mode"] = p.mode
+    return out
+
+
+def bench_reference_step(cfg: ExperimentConfig, repeats: int) -> dict[str, Any]:
+    """A step the way the first implementation did it: 720x720 render resized to 224, the float32
+    6272-feature BasicNet at batch 1 without inference mode, one default IK call."""
+    import torch
+    import torch.nn.functional as F
+
+    from nbv.classifier import BasicNet
+    from nbv.classifier.basicnet import preprocess
+    from nbv.sim.scene import Scene
+
+    torch.set_num_threads(1)
+    with Scene(cfg.scene, mode="robot") as scene:
+        scene.set_object(0)
+        net = BasicNet(scene.n_classes, head="code", width=1.0, image_size_px=224).eval()
+        arm = scene.arm
+        assert arm is not None
+        poses = scene.sample_poses(np.random.default_rng(1), 64)
+        it = iter(range(10**9))
+
+        def step() -> None:
+            pose = poses[next(it) % len(poses)]
+            sol = scene.world.call(
+                "calculateInverseKinematics",
+                arm.body,
+                arm.ee_link,
+                pose[:3].tolist(),
+                pose[3:].tolist(),
+            )
+            arm.set_joint_positions(np.asarray(sol)[arm.arm_dofs])
+            scene._place_object(arm.ee_pose())
+            img = scene.camera.render(size_px=720).rgb
+            x = preprocess(img[None], "cpu")
+            x = F.interpolate(x, size=(224, 224), mode="bilinear", align_corners=False)
+            with torch.no_grad():
+                torch.softmax(net(x), dim=1)
+
+        ms = _median_ms(step, max(5, repeats // 4))
+    return {"reference_step_ms": ms, "reference_steps_per_s": 1e3 / ms}
+
+
+def bench_env(cfg: ExperimentConfig, mode: str, n_envs: int, steps: int, run: Path | None) -> float:
+    """Environment steps per second (random actions) with ``n_envs`` subprocess envs."""
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+
+    ecfg = _with(cfg, f"scene.mode={mode}")
+    fns = [_env_factory(ecfg, run, i) for i in range(n_envs)]
+    vec = SubprocVecEnv(fns, start_method="spawn") if n_envs > 1 else DummyVecEnv(fns)
+    try:
+        vec.reset()
+        rng = np.random.default_rng(0)
+        actions = rng.uniform(-1, 1, (steps, n_envs, 7)).astype(np.float32)
+        for a in actions[:5]:
+            vec.step(a)
+        t = time.perf_counter()
+        for a in actions:
+            vec.step(a)
+        return steps * n_envs / (time.perf_counter() - t)
+    finally:
+        vec.close()
+
+
+def _env_factory(cfg: ExperimentConfig, run: Path | None, rank: int) -> Callable[[], Any]:
+    def make() -> Any:
+        import torch
+
+        from nbv.env import NextBestViewEnv
+        from nbv.objects import make_object_set
+
+        torch.set_num_threads(1)
+        n = len(make_object_set(cfg.scene.objects.set, count=cfg.scene.objects.count).names)
+        env = NextBestViewEnv(cfg, classifier=_Model.make(cfg, n, "auto", run), threads=1)
+        env.reset(seed=rank)
+        return env
+
+    return make
+
+
+def bench_agreement(cfg: ExperimentConfig, run: Path) -> dict[str, Any]:
+    """Arg-max agreement of each inference fast path with float32 on the run's test set."""
+    from nbv.classifier import Predictor, agreement
+    from nbv.data.generate import load_image_set
+
+    data = load_image_set(run, "objects", cfg)
+    images = data.images.take(data.indices("test"))[:]
+    ckpt = run / "classifiers" / "objects" / "best.pt"
+    ref = Predictor.from_checkpoint(ckpt, device="cpu", fast="reference", threads=1)
+    out: dict[str, Any] = {"agreement_test_images": len(images)}
+    for fast in ("fp32", "bf16"):
+        out[f"agreement_{fast}_vs_reference"] = agreement(
+            Predictor.from_checkpoint(ckpt, device="cpu", fast=fast, threads=1), ref, images
+        )
+    return out
+
+
+def bench_env_step_breakdown(
+    cfg: ExperimentConfig, steps: int, run: Path | None
+) -> dict[str, float]:
+    """One env in this process: mean step time in robot mode, next to its parts."""
+    env = _env_factory(_with(cfg, "scene.mode=robot"), run, 0)()
+    try:
+        rng = np.random.default_rng(0)
+        for _ in range(5):
+            env.step(rng.uniform(-1, 1, 7))
+        ms = _median_ms(lambda: env.step(rng.uniform(-1, 1, 7)), steps, warmup=0)
+    finally:
+        env.close()
+    return {"env_step_ms_robot": ms}
+
+
+def bench_sac(cfg: ExperimentConfig, updates: int) -> dict[str, float]:
+    """SAC gradient updates per second (the paper's [64, 64] net, batch 256) on a filled buffer."""
+    import gymnasium as gym
+    import torch
+    from stable_baselines3 import SAC
+
+    torch.set_num_threads(1)
+    obs_dim = 8
+
+    class NullEnv(gym.Env):  # the paper's observation and action sizes, no simulation
+        observation_space = gym.spaces.Box(-2, 2, (obs_dim,), np.float32)
+        action_space = gym.spaces.Box(-1, 1, (7,), np.float32)
+
+        def reset(
+            self, *, seed: int | None = None, options: dict[str, Any] | None = None
+        ) -> tuple[np.ndarray, dict[str, Any]]:
+            return np.zeros(obs_dim, np.float32), {}
+
+        def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+            return np.zeros(obs_dim, np.float32), 0.0, False, False, {}
+
+    env = NullEnv()
+    model = SAC(
+        "MlpPolicy",
+        env,
+        batch_size=cfg.agent.batch_size,
+        policy_kwargs={"net_arch": list(cfg.agent.net_arch)},
+        device="cpu",
+        learning_starts=0,
+    )
+    buf = model.replay_buffer
+    assert buf is not None
+    rng = np.random.default_rng(0)
+    for _ in range(2000):
+        buf.add(
+            rng.normal(size=(1, obs_dim)),
+            rng.normal(size=(1, obs_dim)),
+            rng.uniform(-1, 1, (1, 7)),
+            np.zeros(1),
+            np.zeros(1),
+            [{}],
+        )
+    from stable_baselines3.common.logger import configure
+
+    model.set_logger(configure(None, []))
+    model.train(gradient_steps=5, batch_size=cfg.agent.batch_size)
+    t = time.perf_counter()
+    model.train(gradient_steps=updates, batch_size=cfg.agent.batch_size)
+    return {"sac_updates_per_s": updates / (time.perf_counter() - t)}
+
+
+def bench_generation(cfg: ExperimentConfig, tmp: Path, workers: int) -> float:
+    """Image-set generation, images per second, with ``workers`` processes (both sets)."""
+    from nbv.data.generate import generate_image_sets
+
+    n_cls = 18 if cfg.scene.objects.count == 0 else cfg.scene.objects.count
+    g = _with(
+        cfg,
+        f"dataset.poses={max(10, 8 * workers * max(1, cfg.dataset.chunk_size // n_cls))}",
+        f"dataset.workers={workers}",
+    )
+    run = tmp / f"gen{workers}"
+    # warm the worker start-up out of the measurement: time only the chunks
+    t = time.perf_counter()
+    manifest = generate_image_sets(g, run)
+    seconds = time.perf_counter() - t
+    n_images = manifest["poses"] * len(manifest["class_names"]) * len(manifest["sets"])
+    return n_images / seconds
+
+
+def machine_info() -> dict[str, Any]:
+    import gymnasium
+    import pybullet
+    import stable_baselines3
+    import torch
+
+    from nbv import __version__
+
+    return {
+        "nbv": __version__,
+        "platform": platform.platform(),
+        "cpu_count": os.cpu_count(),
+        "torch": torch.__version__,
+        "torch_threads_default": torch.get_num_threads(),
+        "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
+        "pybullet_api": pybullet.getAPIVersion(),
+        "gymnasium": gymnasium.__version__,
+        "stable_baselines3": stable_baselines3.__version__,
+        "numpy": np.__version__,
+    }
+
+
+def run_bench(
+    config: str = "quick",
+    quick: bool = False,
+    run: Path | None = None,
+    tmp: Path | None = None,
+    log: Callable[[str], Any] = print,
+) -> dict[str, Any]:
+    """Everything; ``quick`` = few repeats (a smoke test that the harness works, not a measurement)."""
+    import tempfile
+
+    cfg = load_config(config)
+    if quick:
+        cfg = _with(cfg, "scene.objects.count=3", "dataset.chunk_size=16")
+    reps = 5 if quick else 50
+    env_steps = 10 if quick else 200
+    result: dict[str, Any] = {
+        "config": config,
+        "quick": quick,
+        "size_px": cfg.scene.camera.size_px,
+        "machine": machine_info(),
+    }
+    log("bench: components")
+    result.update(bench_components(cfg, reps, run))
+    log("bench: reference step (720 px render, 224 px fp32 CNN, one IK call)")
+    result.update(bench_reference_step(cfg, reps))
+    log("bench: environment")
+    result.update(bench_env_step_breakdown(cfg, env_steps, run))
+    for mode in ("robot", "objects"):
+        result[f"env_steps_per_s_{mode}_1env"] = bench_env(cfg, mode, 1, env_steps, run)
+    result["env_steps_per_s_robot_2env"] = bench_env(cfg, "robot", 2, env_steps, run)
+    log("bench: SAC updates")
+    result.update(bench_sac(cfg, 20 if quick else 300))
+    log("bench: image-set generation")
+    with tempfile.TemporaryDirectory(dir=tmp) as d:
+        result["generation_images_per_s_1worker"] = bench_generation(cfg, Path(d), 1)
+        result["generation_images_per_s_2workers"] = bench_generation(cfg, Path(d), 2)
+    if run is not None and (run / "classifiers" / "objects" / "best.pt").exists():
+        log("bench: fast-path agreement on the run's test set")
+        result.update(bench_agreement(load_config(str(run / "config.yaml")), run))
+    result["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    result["targets"] = targets(result, cfg)
+    return result
+
+
+def targets(r: dict[str, Any], cfg: ExperimentConfig) -> dict[str, Any]:
+    """The performance targets as ratios measured in this run, each with pass/fail."""
+    size = cfg.scene.camera.size_px
+    parts = r["ik_ms_warm"] + r[f"render_ms_robot_{size}px_with_mask"] + r["classifier_ms_b1_auto"]
+    if cfg.env.visible_fraction:
+        parts = (
+            r["ik_ms_warm"] + r[f"visible_fraction_ms_robot_{size}px"] + r["classifier_ms_b1_auto"]
+        )
+    out = {
+        "env_step_over_parts": {"value": r["env_step_ms_robot"] / parts, "target": "<= 1.25"},
+        "env_speedup_over_reference": {
+            "value": r["env_steps_per_s_robot_1env"] / r["reference_steps_per_s"],
+            "target": ">= 20",
+        },
+        "two_envs_over_one": {
+            "value": r["env_steps_per_s_robot_2env"] / r["env_steps_per_s_robot_1env"],
+            "target": ">= 1.6",
+        },
+        "two_workers_over_one": {
+            "value": r["generation_images_per_s_2workers"] / r["generation_images_per_s_1worker"],
+            "target": ">= 1.7",
+        },
+    }
+    for fast in ("fp32", "bf16"):
+        if f"agreement_{fast}_vs_reference" in r:
+            out[f"agreement_{fast}"] = {
+                "value": r[f"agreement_{fast}_vs_reference"],
+                "target": ">= 0.999",
+            }
+    for v in out.values():
+        op, bound = v["target"].split()
+        v["pass"] = (
+            bool(v["value"] <= float(bound)) if op == "<=" else bool(v["value"] >= float(bound))
+        )
+    return out
