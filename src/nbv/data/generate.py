@@ -198,6 +198,8 @@ def generate_image_sets(
     names = make_object_set(o.set, count=o.count, frame=o.frame, mesh_scale=o.mesh_scale).names
     layout = Layout(run / "images")
     total = n_chunks(cfg, len(names))
+    for stale in layout.root.glob("*/.*.tmp"):  # left by a killed run: never a finished chunk
+        stale.unlink(missing_ok=True)
     todo = [c for c in range(total) if not chunk_done(layout, c)]
     cfg_dict = to_dict(cfg)
     started = time.perf_counter()

@@ -1,0 +1,140 @@
+"""Crashes: kill -9 a tiny job at a random point, run the same command again, and get the same
+result as an uninterrupted run."""
+
+from __future__ import annotations
+
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+
+NBV = [sys.executable, "-m", "nbv.cli"]
+CONFIG = [
+    "--config",
+    "tiny",
+    "--set",
+    "dataset.poses=60",
+    "--set",
+    "classifier.epochs=6",
+    "--set",
+    "agent.total_steps=120",
+]
+
+
+def run_nbv(*args: str) -> None:
+    subprocess.run([*NBV, *args], check=True, capture_output=True, timeout=300)
+
+
+def kill_when(args: list[str], ready: Callable[[], bool], timeout_s: float = 120) -> bool:
+    """Start ``nbv args``, SIGKILL it as soon as ``ready()``; False if it finished first."""
+    proc = subprocess.Popen([*NBV, *args], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    t0 = time.monotonic()
+    try:
+        while proc.poll() is None and time.monotonic() - t0 < timeout_s:
+            if ready():
+                os.kill(proc.pid, signal.SIGKILL)
+                proc.wait()
+                return True
+            time.sleep(0.005)
+        return False
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    run = tmp_path_factory.mktemp("ref") / "run"
+    run_nbv("dataset", "generate", "--run", str(run), *CONFIG)
+    run_nbv("classifier", "train", "--model", "objects", "--run", str(run))
+    return run
+
+
+def test_killed_image_generation_resumes_to_identical_bytes(reference: Path, tmp_path: Path):
+    run = tmp_path / "run"
+    k = random.Random().randint(1, 10)  # kill after k of the 12 chunks
+    killed = kill_when(
+        ["dataset", "generate", "--run", str(run), *CONFIG],
+        lambda: len(list((run / "images" / "meta").glob("chunk_*.npz"))) >= k,
+    )
+    assert killed, "the job finished before it could be killed"
+    run_nbv("dataset", "generate", "--run", str(run))
+    for sub in ("objects", "robot", "meta"):
+        ref = sorted((reference / "images" / sub).iterdir())
+        got = sorted((run / "images" / sub).iterdir())
+        assert [p.name for p in got] == [p.name for p in ref]
+        for a, b in zip(ref, got, strict=True):
+            assert a.read_bytes() == b.read_bytes(), b
+
+
+def test_killed_classifier_training_resumes_to_identical_weights(reference: Path, tmp_path: Path):
+    import shutil
+
+    import torch
+
+    run = tmp_path / "run"
+    shutil.copytree(reference / "images", run / "images")
+    shutil.copy(reference / "config.yaml", run / "config.yaml")
+    k = random.Random().randint(1, 4)  # kill after k of 6 epochs
+    history = run / "classifiers" / "objects" / "history.csv"
+    killed = kill_when(
+        ["classifier", "train", "--model", "objects", "--run", str(run)],
+        lambda: history.exists() and len(history.read_text().splitlines()) > k,
+    )
+    assert killed
+    run_nbv("classifier", "train", "--model", "objects", "--run", str(run))
+    a = torch.load(reference / "classifiers" / "objects" / "best.pt", weights_only=False)["model"]
+    b = torch.load(run / "classifiers" / "objects" / "best.pt", weights_only=False)["model"]
+    assert a.keys() == b.keys()
+    for key in a:
+        assert torch.equal(a[key], b[key]), key
+
+
+def test_killed_agent_training_resumes_and_finishes(reference: Path, tmp_path: Path):
+    import json
+    import shutil
+
+    run = tmp_path / "run"
+    for sub in ("images", "classifiers"):
+        shutil.copytree(reference / sub, run / sub)
+    shutil.copy(reference / "config.yaml", run / "config.yaml")
+    state = run / "agents" / "agent4" / "checkpoint" / "state.json"
+    killed = kill_when(["agent", "train", "--agent", "agent4", "--run", str(run)], state.exists)
+    assert killed
+    run_nbv("agent", "train", "--agent", "agent4", "--run", str(run))
+    summary = json.loads((run / "agents" / "agent4" / "training.json").read_text())
+    assert summary["steps"] == 120
+    steps = [json.loads(state.read_text())["num_timesteps"]]
+    assert steps == [120]
+
+
+def test_corrupted_chunk_and_checkpoint_give_clear_errors(reference: Path, tmp_path: Path):
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(reference, run)
+    chunk = run / "images" / "robot" / "chunk_00003.npy"
+    chunk.write_bytes(chunk.read_bytes()[:100])
+    proc = subprocess.run(
+        [*NBV, "classifier", "train", "--model", "robot", "--run", str(run)],
+        capture_output=True,
+        text=True,
+    )
+    assert proc.returncode == 2
+    assert "chunk_00003.npy" in proc.stderr and "Traceback" not in proc.stderr
+    ckpt = run / "classifiers" / "objects" / "last.pt"
+    ckpt.write_bytes(b"garbage")
+    proc = subprocess.run(
+        [*NBV, "classifier", "train", "--model", "objects", "--run", str(run)],
+        capture_output=True,
+        text=True,
+    )
+    assert proc.returncode == 2
+    assert "last.pt" in proc.stderr and "Traceback" not in proc.stderr
