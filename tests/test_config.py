@@ -80,6 +80,10 @@ def test_overrides_are_typed():
     assert cfg.scene.camera.size_px == 48
     assert cfg.agent.net_arch == (32, 32)
     assert cfg.env.observation == "deployable"
+    assert (
+        load_config("tiny", ["scene.arm.position_tolerance_m=1e-3"]).scene.arm.position_tolerance_m
+        == 0.001
+    )
 
 
 @pytest.mark.parametrize(

@@ -1,6 +1,7 @@
 # The README's main job: the whole study at reduced scale on a 2-core laptop (budget ~20 min).
-# Labelled "quick" in every output: fewer poses, 64 px images, a half-width BasicNet, short
-# training, and few evaluation episodes. See docs/ for the accuracy-vs-resolution table behind it.
+# Labelled "quick" in every output: 200 poses per class (paper 2000), 64 px images (paper 224), a
+# half-width BasicNet, short training, 12k SAC steps per agent (paper 900k), few evaluation
+# episodes. docs/CLASSIFIER.md has the accuracy-vs-resolution-vs-time table behind the choice.
 name: quick
 scene:
   camera:
@@ -10,11 +11,11 @@ dataset:
   chunk_size: 512
 classifier:
   width: 0.5
-  epochs: 25
+  epochs: 15
   batch_size: 64
-  lr_step_epochs: 10
-  patience: 8
-  finetune_epochs: 15
+  lr_step_epochs: 8
+  patience: 5
+  finetune_epochs: 10
 agent:
   total_steps: 12000
   learning_starts: 1000
@@ -23,4 +24,5 @@ agent:
   val_episodes_per_object: 2
   checkpoint_every_steps: 2000
 eval:
-  episodes_per_object: 10
+  episodes_per_object: 5
+  greedy_candidates: 4

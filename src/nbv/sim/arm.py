@@ -19,8 +19,8 @@ import numpy as np
 
 from nbv.config import ArmConfig
 from nbv.errors import ConfigError
-from nbv.geometry import normalize_quat, quat_angle_deg
-from nbv.sim.world import World
+from nbv.geometry import normalize_quat, quat_angle_deg, quat_to_matrix
+from nbv.sim.world import World, c_stdout_to_stderr
 
 KINOVA_DATA = Path(__file__).with_name("j2s7s300.json")
 
@@ -113,6 +113,20 @@ def kinova_urdf() -> str:
     return "\n".join(out) + "\n"
 
 
+def kinova_reach() -> tuple[np.ndarray, float, float]:
+    """(shoulder position, wrist-centre offset behind the EE, largest shoulder-to-wrist distance)
+    of the j2s7s300, from its joint origins: joint 2 is the shoulder, joint 6 the wrist centre."""
+    joints = {j["name"]: j for j in kinova_definition()["joints"]}
+
+    def length(name: str) -> float:
+        return float(np.linalg.norm(joints[f"j2s7s300_joint_{name}"]["origin_xyz"]))
+
+    shoulder = np.array([0.0, 0.0, length("1") + abs(joints["j2s7s300_joint_2"]["origin_xyz"][2])])
+    reach = length("3") + length("4") + length("5") + length("6")
+    wrist_offset = length("7") + length("end_effector")
+    return shoulder, wrist_offset, reach
+
+
 class Arm:
     """An arm in a :class:`World`, driven by absolute end-effector poses."""
 
@@ -125,16 +139,20 @@ class Arm:
             with tempfile.TemporaryDirectory(prefix="nbv-urdf-") as tmp:
                 path = Path(tmp) / "j2s7s300.urdf"
                 path.write_text(kinova_urdf())
-                self.body = world.call("loadURDF", str(path), useFixedBase=True)
+                with c_stdout_to_stderr():
+                    self.body = world.call("loadURDF", str(path), useFixedBase=True)
             ee_name = kinova_definition()["ee_link"]
             home = tuple(kinova_definition()["home_joint_angles_rad"])
         elif cfg.model in BUNDLED_ARMS:
             import pybullet_data
 
             spec = BUNDLED_ARMS[cfg.model]
-            self.body = world.call(
-                "loadURDF", str(Path(pybullet_data.getDataPath()) / spec["urdf"]), useFixedBase=True
-            )
+            with c_stdout_to_stderr():
+                self.body = world.call(
+                    "loadURDF",
+                    str(Path(pybullet_data.getDataPath()) / spec["urdf"]),
+                    useFixedBase=True,
+                )
             ee_name = cfg.ee_link or spec["ee_link"]
             home = spec["home"]
         else:
@@ -145,7 +163,8 @@ class Arm:
                     f"{', '.join(BUNDLED_ARMS)}, or the path of an existing .urdf file)"
                 )
             try:
-                self.body = world.call("loadURDF", str(path), useFixedBase=True)
+                with c_stdout_to_stderr():
+                    self.body = world.call("loadURDF", str(path), useFixedBase=True)
             except p.error as exc:
                 raise ConfigError(
                     f"scene.arm.model: PyBullet cannot load {str(path)!r} ({exc})"
@@ -153,7 +172,22 @@ class Arm:
             ee_name = cfg.ee_link
         self._index_joints(ee_name)
         self.home = np.array(home[: len(self.arm_joints)] if home else self.rest, dtype=np.float64)
+        self._reach = kinova_reach() if cfg.model == "j2s7s300" else None
         self.reset_home()
+
+    def clearly_unreachable(self, target: np.ndarray, margin_m: float = 0.03) -> bool:
+        """Whether the wrist centre the pose needs lies beyond the stretched arm (Kinova only).
+
+        Used only to skip the random IK restarts: the pose is still solved from the current and
+        the home configuration and reported with its real error (docs/SCENE.md: this test
+        predicts the IK outcome for 99 % of poses).
+        """
+        if self._reach is None:
+            return False
+        shoulder, wrist_offset, reach = self._reach
+        approach = quat_to_matrix(target[3:7])[:, 2]  # the EE z axis points out of the palm
+        wrist = target[:3] - wrist_offset * approach
+        return bool(np.linalg.norm(wrist - shoulder) > reach + margin_m)
 
     # ------------------------------------------------------------------ structure
     def _index_joints(self, ee_name: str) -> None:
@@ -235,9 +269,10 @@ class Arm:
         ranges = hi - lo
         starts = [self.joint_positions()] if warm_start else []
         starts.append(self.home)
-        rng = np.random.default_rng(12345)  # fixed: the same pose always gets the same restarts
-        for _ in range(3):
-            starts.append(rng.uniform(lo[self.arm_dofs], hi[self.arm_dofs]))
+        if not self.clearly_unreachable(target):  # restarts only where they can help
+            rng = np.random.default_rng(12345)  # fixed: the same pose always gets the same restarts
+            for _ in range(3):
+                starts.append(rng.uniform(lo[self.arm_dofs], hi[self.arm_dofs]))
         best: tuple[float, np.ndarray, np.ndarray, float, float] | None = None
         for start in starts:
             q = np.clip(start, lo[self.arm_dofs], hi[self.arm_dofs])

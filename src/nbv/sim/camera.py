@@ -8,6 +8,7 @@ from typing import NamedTuple
 import numpy as np
 
 from nbv.config import CameraConfig
+from nbv.errors import ConfigError
 from nbv.sim.world import World
 
 
@@ -37,9 +38,18 @@ class Camera:
         )
         self.eye = np.asarray(cfg.eye_m, dtype=np.float64)
         forward = np.asarray(cfg.direction, dtype=np.float64)
+        if not np.linalg.norm(forward) > 1e-9:
+            raise ConfigError(
+                f"scene.camera.direction: invalid value {list(cfg.direction)} (allowed: a non-zero vector)"
+            )
         self.forward = forward / np.linalg.norm(forward)
         up = np.asarray(cfg.up, dtype=np.float64)
         right = np.cross(self.forward, up)
+        if not float(np.linalg.norm(right)) > 1e-6 * float(np.linalg.norm(up)):
+            raise ConfigError(
+                f"scene.camera.up: invalid value {list(cfg.up)} (allowed: a non-zero vector not "
+                f"parallel to scene.camera.direction {list(cfg.direction)})"
+            )
         self.right = right / np.linalg.norm(right)
         self.up = np.cross(self.right, self.forward)
         p = world.p

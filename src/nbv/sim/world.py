@@ -6,15 +6,44 @@ import contextlib
 import ctypes
 import os
 import sys
+import tempfile
+from collections.abc import Iterator
 from types import ModuleType
 from typing import Any
 
 _PYBULLET: ModuleType | None = None
 
 
+@contextlib.contextmanager
+def c_stdout_to_stderr() -> Iterator[None]:
+    """Pass what C code prints to stdout (PyBullet's b3Warning/b3Error lines while loading a
+    URDF) on to stderr instead, as whole lines, so that stdout stays machine-readable
+    (``nbv scene render --info`` prints JSON lines)."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    with tempfile.TemporaryFile() as captured:
+        try:
+            os.dup2(captured.fileno(), 1)
+            try:
+                yield
+            finally:
+                # flush C stdio while fd 1 still points at the capture (no-op without libc)
+                with contextlib.suppress(OSError, AttributeError):
+                    ctypes.CDLL(None).fflush(None)
+        finally:
+            os.dup2(saved, 1)
+            os.close(saved)
+            captured.seek(0)
+            text = captured.read()
+            if text:
+                sys.stderr.flush()
+                os.write(2, text if text.endswith(b"\n") else text + b"\n")
+
+
 def import_pybullet() -> ModuleType:
-    """Import pybullet without its "pybullet build time" line on stdout (it would corrupt JSON
-    output such as ``nbv scene render --info``)."""
+    """Import pybullet without its "pybullet build time" line (stdout or stderr, depending on the
+    build): on stdout it would corrupt JSON output such as ``nbv scene render --info``, on stderr
+    it would add a line to every one-line error message."""
     global _PYBULLET
     if _PYBULLET is not None:
         return _PYBULLET
@@ -22,18 +51,22 @@ def import_pybullet() -> ModuleType:
         _PYBULLET = sys.modules["pybullet"]
         return _PYBULLET
     sys.stdout.flush()
-    saved = os.dup(1)
+    sys.stderr.flush()
+    saved = os.dup(1), os.dup(2)
     devnull = os.open(os.devnull, os.O_WRONLY)
     try:
         os.dup2(devnull, 1)
+        os.dup2(devnull, 2)
         import pybullet
 
         # flush C stdio while it still points at /dev/null (no-op where libc is not found)
         with contextlib.suppress(OSError, AttributeError):
             ctypes.CDLL(None).fflush(None)
     finally:
-        os.dup2(saved, 1)
-        os.close(saved)
+        os.dup2(saved[0], 1)
+        os.dup2(saved[1], 2)
+        os.close(saved[0])
+        os.close(saved[1])
         os.close(devnull)
     _PYBULLET = pybullet
     return pybullet
