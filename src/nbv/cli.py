@@ -235,6 +235,7 @@ def cmd_bench(args: argparse.Namespace) -> None:
         quick=args.quick,
         run=Path(args.run) if args.run else None,
         log=lambda m: print(m, file=sys.stderr),
+        endurance_steps=args.endurance,
     )
     if args.json:
         atomic_write_json(args.json, result)

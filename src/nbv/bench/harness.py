@@ -286,6 +286,91 @@ def bench_generation(cfg: ExperimentConfig, tmp: Path, workers: int) -> float:
     return n_images / seconds
 
 
+def bench_classifier_training(cfg: ExperimentConfig, images: int) -> float:
+    """Classifier training throughput (images/s) on synthetic images at the configured size."""
+    import tempfile
+
+    import torch
+
+    from nbv.classifier import train_classifier
+
+    torch.set_num_threads(cfg.classifier.threads or (os.cpu_count() or 1))
+    size = cfg.scene.camera.size_px
+    rng = np.random.default_rng(0)
+    x = rng.integers(0, 256, (images, size, size, 3), dtype=np.uint8)
+    y = np.arange(images) % 3
+    c = _with(cfg, "classifier.epochs=2", "classifier.patience=0").classifier
+    with tempfile.TemporaryDirectory() as d:
+        res = train_classifier(x, y, x[:32], y[:32], 3, c, Path(d), seed=0, log=lambda m: None)
+    return 2 * images / res.seconds
+
+
+def bench_training_loop(cfg: ExperimentConfig, steps: int, run: Path | None) -> float:
+    """SAC training steps/s end to end (env + updates) in objects mode, one env."""
+    import torch
+    from stable_baselines3 import SAC
+
+    torch.set_num_threads(1)
+    env = _env_factory(_with(cfg, "scene.mode=objects"), run, 0)()
+    try:
+        a = cfg.agent
+        model = SAC(
+            "MlpPolicy",
+            env,
+            batch_size=a.batch_size,
+            learning_starts=50,
+            policy_kwargs={"net_arch": list(a.net_arch)},
+            device="cpu",
+            seed=0,
+        )
+        model.learn(60)
+        t = time.perf_counter()
+        model.learn(steps, reset_num_timesteps=False)
+        return steps / (time.perf_counter() - t)
+    finally:
+        env.close()
+
+
+def bench_endurance(cfg: ExperimentConfig, steps: int, run: Path | None) -> dict[str, Any]:
+    """``steps`` env steps in one process (robot mode): memory growth, and PyBullet clients left
+    connected after 20 envs were made and closed."""
+    from nbv.sim.world import import_pybullet
+
+    def rss_mb() -> float:
+        with open("/proc/self/statm") as fh:
+            return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+    env = _env_factory(_with(cfg, "scene.mode=robot"), run, 0)()
+    rng = np.random.default_rng(0)
+    samples = []
+    t = time.perf_counter()
+    try:
+        for i in range(steps):
+            _, _, term, trunc, _ = env.step(rng.uniform(-1, 1, 7))
+            if term or trunc:
+                env.reset()
+            if i % max(1, steps // 20) == 0:
+                samples.append(rss_mb())
+    finally:
+        env.close()
+    seconds = time.perf_counter() - t
+    p = import_pybullet()
+    ids = []
+    for k in range(20):
+        e = _env_factory(_with(cfg, "scene.mode=objects"), run, k)()
+        ids.append(e.unwrapped.scene.world.id if hasattr(e, "unwrapped") else e.scene.world.id)
+        e.close()
+    leaked = sum(1 for i in ids if p.isConnected(physicsClientId=i))
+    return {
+        "endurance_steps": steps,
+        "endurance_steps_per_s": steps / seconds,
+        "endurance_rss_mb_first": samples[1] if len(samples) > 1 else samples[0],
+        "endurance_rss_mb_last": rss_mb(),
+        "endurance_rss_growth_mb": rss_mb() - (samples[1] if len(samples) > 1 else samples[0]),
+        "leaked_pybullet_clients": leaked,
+    }
+
+
 def machine_info() -> dict[str, Any]:
     import gymnasium
     import pybullet
@@ -314,6 +399,7 @@ def run_bench(
     run: Path | None = None,
     tmp: Path | None = None,
     log: Callable[[str], Any] = print,
+    endurance_steps: int = 0,
 ) -> dict[str, Any]:
     """Everything; ``quick`` = few repeats (a smoke test that the harness works, not a measurement)."""
     import tempfile
@@ -340,6 +426,12 @@ def run_bench(
     result["env_steps_per_s_robot_2env"] = bench_env(cfg, "robot", 2, env_steps, run)
     log("bench: SAC updates")
     result.update(bench_sac(cfg, 20 if quick else 300))
+    log("bench: SAC training loop")
+    result["training_steps_per_s_objects"] = bench_training_loop(cfg, 40 if quick else 500, run)
+    log("bench: classifier training")
+    result["classifier_training_images_per_s"] = bench_classifier_training(
+        cfg, 64 if quick else 512
+    )
     log("bench: image-set generation")
     with tempfile.TemporaryDirectory(dir=tmp) as d:
         result["generation_images_per_s_1worker"] = bench_generation(cfg, Path(d), 1)
@@ -347,6 +439,9 @@ def run_bench(
     if run is not None and (run / "classifiers" / "objects" / "best.pt").exists():
         log("bench: fast-path agreement on the run's test set")
         result.update(bench_agreement(load_config(str(run / "config.yaml")), run))
+    if endurance_steps:
+        log(f"bench: endurance ({endurance_steps} env steps)")
+        result.update(bench_endurance(cfg, endurance_steps, run))
     result["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     result["targets"] = targets(result, cfg)
     return result

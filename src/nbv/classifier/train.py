@@ -79,9 +79,14 @@ class ImageSource(Protocol):
     """uint8 images (N, H, W, C) indexable by slices and index arrays: an ndarray, a memmap, or
     a lazy view over dataset chunks (:class:`nbv.data.generate.ChunkedImages`)."""
 
-    shape: tuple[int, ...]
-    ndim: int
-    dtype: np.dtype
+    @property
+    def shape(self) -> tuple[int, ...]: ...
+
+    @property
+    def ndim(self) -> int: ...
+
+    @property
+    def dtype(self) -> np.dtype: ...
 
     def __len__(self) -> int: ...
 

@@ -1,0 +1,60 @@
+"""The benchmark harness keeps working (its quick mode; the numbers themselves are not asserted)."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+from nbv.bench.harness import run_bench, targets
+from nbv.config import load_config
+
+
+def test_bench_quick_mode_produces_every_figure(tmp_path: Path):
+    result = run_bench("quick", quick=True, tmp=tmp_path, log=lambda m: None, endurance_steps=30)
+    for key in (
+        "ik_ms_cold",
+        "render_ms_robot_64px",
+        "render_ms_objects_224px",
+        "classifier_ms_b1_auto",
+        "classifier_ms_per_image_b64_bf16",
+        "reference_steps_per_s",
+        "env_step_ms_robot",
+        "env_steps_per_s_robot_1env",
+        "env_steps_per_s_objects_1env",
+        "env_steps_per_s_robot_2env",
+        "sac_updates_per_s",
+        "training_steps_per_s_objects",
+        "classifier_training_images_per_s",
+        "generation_images_per_s_1worker",
+        "generation_images_per_s_2workers",
+        "peak_rss_mb",
+        "endurance_rss_growth_mb",
+        "leaked_pybullet_clients",
+    ):
+        assert key in result and math.isfinite(result[key]) and result[key] >= 0, key
+    assert result["leaked_pybullet_clients"] == 0
+    for name, t in result["targets"].items():
+        assert set(t) == {"value", "target", "pass"}, name
+    json.dumps(result)  # JSON-serialisable as written by `nbv bench --json`
+
+
+def test_targets_pass_and_fail_as_the_ratios_say():
+    cfg = load_config("quick")
+    r = {
+        "ik_ms_warm": 1.0,
+        "render_ms_robot_64px_with_mask": 1.0,
+        "visible_fraction_ms_robot_64px": 2.0,
+        "classifier_ms_b1_auto": 2.0,
+        "env_step_ms_robot": 6.0,
+        "env_steps_per_s_robot_1env": 150.0,
+        "reference_steps_per_s": 6.0,
+        "env_steps_per_s_robot_2env": 200.0,
+        "generation_images_per_s_1worker": 100.0,
+        "generation_images_per_s_2workers": 190.0,
+    }
+    t = targets(r, cfg)
+    assert t["env_step_over_parts"]["value"] == 6.0 / 5.0 and t["env_step_over_parts"]["pass"]
+    assert t["env_speedup_over_reference"]["pass"]  # 25x
+    assert not t["two_envs_over_one"]["pass"]  # 1.33x
+    assert t["two_workers_over_one"]["pass"]  # 1.9x
