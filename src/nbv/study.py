@@ -306,6 +306,7 @@ def evaluate_agent(cfg: ExperimentConfig, run: Path, agent: str) -> dict[str, An
         {p: m["accuracy_vs_views"] for p, m in results.items()},
         out / "accuracy_vs_views.png",
         f"{name}: accuracy after k views ({cfg.name})",
+        cis={p: m.get("accuracy_vs_views_ci95", {}) for p, m in results.items()},
     )
     if "agent" in results:
         cm = np.array(results["agent"]["confusion_best_pose_oracle"])
@@ -347,6 +348,7 @@ def _headline(m: dict[str, Any]) -> dict[str, Any]:
         "accuracy_best_pose_oracle": m["accuracy_best_pose_oracle"],
         "accuracy_most_confident": av["most_confident"][-1],
         "accuracy_fused": av["fused"][-1],
+        "accuracy_fused_ci95": m.get("accuracy_vs_views_ci95", {}).get("fused", [[None, None]])[-1],
     }
 
 

@@ -116,6 +116,28 @@ def accuracy_vs_views(ep: Episodes) -> dict[str, list[float]]:
     }
 
 
+def bootstrap_ci(
+    correct: np.ndarray, resamples: int = 2000, level: float = 0.95, seed: int = 0
+) -> tuple[float, float]:
+    """Percentile bootstrap interval of a mean over episodes (one seed: the spread over start
+    poses, not over training runs)."""
+    correct = np.asarray(correct, dtype=np.float64)
+    if len(correct) == 0:
+        return (float("nan"), float("nan"))
+    idx = np.random.default_rng(seed).integers(0, len(correct), (resamples, len(correct)))
+    means = correct[idx].mean(axis=1)
+    a = (1.0 - level) / 2.0
+    return float(np.quantile(means, a)), float(np.quantile(means, 1.0 - a))
+
+
+def accuracy_ci_vs_views(ep: Episodes) -> dict[str, list[list[float]]]:
+    T = ep.c_diff.shape[1]
+    return {
+        rule: [list(bootstrap_ci(decide(ep, k, rule) == ep.true)) for k in range(T)]
+        for rule in DECISION_RULES
+    }
+
+
 def evaluate_episodes(ep: Episodes, n_classes: int) -> dict[str, Any]:
     """Everything metrics.json holds for one policy."""
     T = ep.c_diff.shape[1] - 1
@@ -128,5 +150,6 @@ def evaluate_episodes(ep: Episodes, n_classes: int) -> dict[str, Any]:
         "accuracy_start_view": float(np.mean(ep.pred[:, 0] == ep.true)),
         "accuracy_best_pose_oracle": float(np.mean(best_pred == ep.true)),
         "accuracy_vs_views": accuracy_vs_views(ep),
+        "accuracy_vs_views_ci95": accuracy_ci_vs_views(ep),
         "confusion_best_pose_oracle": confusion_matrix(ep.true, best_pred, n_classes).tolist(),
     }

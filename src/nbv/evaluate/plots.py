@@ -113,9 +113,14 @@ def validation_curves(run: Path) -> Path | None:
     return path
 
 
-def accuracy_vs_views(curves: dict[str, dict[str, list[float]]], path: Path, title: str) -> None:
-    """Accuracy after k views for every policy: label-free decisions solid (fused) and dashed
-    (most confident view), the label-chosen best pose (oracle) dotted."""
+def accuracy_vs_views(
+    curves: dict[str, dict[str, list[float]]],
+    path: Path,
+    title: str,
+    cis: dict[str, dict[str, list[list[float]]]] | None = None,
+) -> None:
+    """Accuracy after k views for every policy, one panel per decision rule (two label-free, one
+    oracle); shaded: 95 % bootstrap intervals over episodes."""
     plt = _plt()
     fig, axes = plt.subplots(1, 3, figsize=(12, 3.6), sharey=True)
     styles = {
@@ -125,7 +130,15 @@ def accuracy_vs_views(curves: dict[str, dict[str, list[float]]], path: Path, tit
     }
     for ax, (rule, label) in zip(axes, styles.items(), strict=True):
         for policy, c in curves.items():
-            ax.plot(range(len(c[rule])), [100 * v for v in c[rule]], marker="o", ms=3, label=policy)
+            (line,) = ax.plot(
+                range(len(c[rule])), [100 * v for v in c[rule]], marker="o", ms=3, label=policy
+            )
+            ci = (cis or {}).get(policy, {}).get(rule)
+            if ci:
+                lo, hi = np.array(ci, dtype=float).T
+                ax.fill_between(
+                    range(len(lo)), 100 * lo, 100 * hi, color=line.get_color(), alpha=0.12
+                )
         ax.set_title(label, fontsize=9)
         ax.set_xlabel("views after the start (k)")
         ax.grid(alpha=0.3)

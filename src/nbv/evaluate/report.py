@@ -53,8 +53,20 @@ def _load(path: Path) -> Any:
     return json.loads(path.read_text()) if path.exists() else None
 
 
+def _ci(h: dict[str, Any]) -> str:
+    ci = h.get("accuracy_fused_ci95") or [None, None]
+    if ci[0] is None or ci[1] is None:
+        return ""
+    return f" [{100 * ci[0]:.0f}, {100 * ci[1]:.0f}]"
+
+
 def _pct(v: float | None) -> str:
     return "-" if v is None else f"{100 * v:.1f}"
+
+
+def _class_names(run: Path) -> list[str]:
+    manifest = _load(run / "images" / "manifest.json")
+    return list(manifest["class_names"]) if manifest else []
 
 
 def build_markdown(run: Path) -> str:
@@ -141,16 +153,30 @@ def build_markdown(run: Path) -> str:
                 f"(paper, single random views: {PAPER_ACCURACY_SINGLE} %).",
                 "",
             ]
+            names = _class_names(run)
+            out += [
+                "<details><summary>per object (true-class confidence, agent)</summary>",
+                "",
+                "| object | start | first (change) | best (change) | steps to best |",
+                "|---|---|---|---|---|",
+            ]
+            for k, v in m["conf_true"]["per_object"].items():
+                label = names[int(k)] if int(k) < len(names) else k
+                out.append(
+                    f"| {label} | {v['start']:.2f} | {v['first']:.2f} ({v['first_change']:+.2f}) | "
+                    f"{v['best']:.2f} ({v['best_change']:+.2f}) | {v['steps_to_best']:.2f} |"
+                )
+            out += ["", "</details>", ""]
         out += [
             "Decisions after all views, for every policy on the same start poses. Only the first two columns "
             "are decisions a deployed system could make (no label).",
             "",
-            "| policy | what it knows | fused probabilities | most confident view | start view only | best pose by C_diff (oracle) | mean best C_diff |",
+            "| policy | what it knows | fused probabilities [95 % CI] | most confident view | start view only | best pose by C_diff (oracle) | mean best C_diff |",
             "|---|---|---|---|---|---|---|",
         ]
         for p, h in s["policies"].items():
             out.append(
-                f"| {p} | {h['description']} | {_pct(h['accuracy_fused'])} | {_pct(h['accuracy_most_confident'])} | "
+                f"| {p} | {h['description']} | {_pct(h['accuracy_fused'])}{_ci(h)} | {_pct(h['accuracy_most_confident'])} | "
                 f"{_pct(h['accuracy_start_view'])} | {_pct(h['accuracy_best_pose_oracle'])} | {h['c_diff']['best']:+.3f} |"
             )
         out.append("")
