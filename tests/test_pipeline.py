@@ -156,3 +156,9 @@ def test_classifier_table_confusion_and_umap(tiny_run: Path, capsys):
             )
             assert np.allclose(cm.sum(axis=1), 1.0)
             assert (tiny_run / "classifiers" / model / f"test_{s}_umap.png").exists()
+
+
+def test_agent_trains_with_two_subprocess_envs(tiny_run: Path):
+    assert main(["agent", "train", "--agent", "agent3", "--n-envs", "2", "--run", str(tiny_run)]) == 0
+    training = json.loads((tiny_run / "agents" / "agent3" / "training.json").read_text())
+    assert training["n_envs"] == 2 and training["steps"] >= 60

@@ -182,7 +182,7 @@ def cmd_agent_train(args: argparse.Namespace) -> None:
     from nbv.study import train_agent
 
     run, cfg = _run(args)
-    s = train_agent(cfg, run, args.agent, args.observation)
+    s = train_agent(cfg, run, args.agent, args.observation, args.n_envs)
     print(
         f"agent {s['agent']}: {s['steps']} steps ({s['steps_per_second_this_call']} steps/s this call), "
         f"validation mean C_diff final {s['final_validation_mean_cdiff']:+.3f}, best "
@@ -330,6 +330,12 @@ def build_parser() -> argparse.ArgumentParser:
     g = group("agent", "SAC agents of the paper (agent1..agent5)")
     p = command(g, "train", cmd_agent_train, "train (or resume) one agent")
     p.add_argument("--agent", required=True, help="agent1 .. agent5 (the paper's table)")
+    p.add_argument(
+        "--n-envs",
+        type=int,
+        default=None,
+        help="parallel environments (subprocesses); default agent.n_envs",
+    )
     p.add_argument(
         "--observation",
         choices=["paper", "paper_code", "deployable"],

@@ -215,11 +215,23 @@ def agent_config(
 
 
 def train_agent(
-    cfg: ExperimentConfig, run: Path, agent: str, observation: str | None = None
+    cfg: ExperimentConfig,
+    run: Path,
+    agent: str,
+    observation: str | None = None,
+    n_envs: int | None = None,
 ) -> dict[str, Any]:
+    """Train one agent; ``n_envs`` (parallel environments) is an execution choice, not part of
+    the run's config."""
     from nbv.agent.sac import train_agent as _train
 
     name, acfg = agent_config(cfg, agent, observation)
+    if n_envs:
+        from nbv.config import apply_overrides, from_dict, to_dict
+
+        acfg = from_dict(
+            ExperimentConfig, apply_overrides(to_dict(acfg), [f"agent.n_envs={n_envs}"])
+        )
     t0 = time.perf_counter()
     summary = _train(acfg, run, name, log=log)
     record_time(run, f"agent_{name}", time.perf_counter() - t0)
