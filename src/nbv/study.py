@@ -260,7 +260,7 @@ def evaluate_agent(cfg: ExperimentConfig, run: Path, agent: str) -> dict[str, An
     out = run / "eval" / name
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    env = NextBestViewEnv(acfg, run=run)
+    env = NextBestViewEnv(acfg, run=run, threads=1)
     e = acfg.eval
     try:
         eval_cfg = from_dict(

@@ -60,9 +60,10 @@ def make_vec_env(cfg: ExperimentConfig, run: Path, seed: int) -> Any:
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
     n = cfg.agent.n_envs
-    # torch with 2 threads collapses when the other core is busy: 1 thread whenever processes share cores
-    threads = 1 if n > 1 else 0
-    fns = [make_env_fn(cfg, run, seed + 1000 * i, threads) for i in range(n)]
+    # one torch thread everywhere: with 2, OpenMP threads wait on each other whenever the other
+    # core is busy (a SAC step became >6x slower), and the [64, 64] MLP and a batch-1 CNN forward
+    # gain little from a second thread anyway (docs/PERFORMANCE.md)
+    fns = [make_env_fn(cfg, run, seed + 1000 * i, threads=1) for i in range(n)]
     return SubprocVecEnv(fns, start_method="spawn") if n > 1 else DummyVecEnv(fns)
 
 
@@ -144,10 +145,9 @@ def train_agent(
             )
     save_config(cfg, out / "config.yaml")
     a = cfg.agent
-    if a.n_envs > 1:
-        torch.set_num_threads(1)
+    torch.set_num_threads(1)
     vec = make_vec_env(cfg, run, cfg.seed)
-    val_env = NextBestViewEnv(cfg, run=run)
+    val_env = NextBestViewEnv(cfg, run=run, threads=1)
     n_classes = val_env.n_classes
     starts = validation_starts(cfg, n_classes, out / "val_starts.npz")
     state_path = ckpt / "state.json"
