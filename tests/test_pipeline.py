@@ -159,6 +159,8 @@ def test_classifier_table_confusion_and_umap(tiny_run: Path, capsys):
 
 
 def test_agent_trains_with_two_subprocess_envs(tiny_run: Path):
-    assert main(["agent", "train", "--agent", "agent3", "--n-envs", "2", "--run", str(tiny_run)]) == 0
+    assert (
+        main(["agent", "train", "--agent", "agent3", "--n-envs", "2", "--run", str(tiny_run)]) == 0
+    )
     training = json.loads((tiny_run / "agents" / "agent3" / "training.json").read_text())
     assert training["n_envs"] == 2 and training["steps"] >= 60
