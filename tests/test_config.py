@@ -144,3 +144,18 @@ def test_round_trip_through_yaml():
 
     cfg = load_config("quick")
     assert from_dict(ExperimentConfig, yaml.safe_load(yaml.safe_dump(to_dict(cfg)))) == cfg
+
+
+def test_deployable_agent_variants():
+    from nbv.study import agent_config
+
+    base = load_config("quick")
+    name, cfg = agent_config(base, "agent5", "deployable")
+    assert name == "agent5-deployable"
+    assert cfg.env.observation == "deployable"
+    assert cfg.agent.init_from == "agent4-deployable"  # same observation size as its start
+    assert agent_config(base, "agent5-deployable")[1] == cfg
+    name, cfg = agent_config(base, "agent4")
+    assert (name, cfg.env.observation, cfg.agent.init_from) == ("agent4", "paper", "")
+    with pytest.raises(ConfigError, match="--agent"):
+        agent_config(base, "agent7")

@@ -207,9 +207,10 @@ def agent_config(
     acfg = overlay(cfg, base)
     name = base
     if observation and observation != acfg.env.observation:
-        acfg = from_dict(
-            ExperimentConfig, apply_overrides(to_dict(acfg), [f"env.observation={observation}"])
-        )
+        changes = [f"env.observation={observation}"]
+        if acfg.agent.init_from:  # agent5 starts from agent4 with the same observation
+            changes.append(f"agent.init_from={acfg.agent.init_from}-{observation}")
+        acfg = from_dict(ExperimentConfig, apply_overrides(to_dict(acfg), changes))
         name = f"{base}-{observation}"
     return name, acfg
 

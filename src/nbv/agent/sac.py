@@ -302,7 +302,8 @@ def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
 def check_agent_name(name: str) -> None:
     from nbv.config import preset_names
 
-    if not name.startswith("agent") or name not in preset_names():
+    base = name.split("-")[0]
+    if not base.startswith("agent") or base not in preset_names():
         raise ConfigError(
             f"--agent: invalid value {name!r} (allowed: agent1, agent2, agent3, agent4, agent5)"
         )
