@@ -74,20 +74,23 @@ def split_of_poses(cfg: ExperimentConfig) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- one chunk (worker)
-_SCENE: Any = None
+_SCENE: tuple[str, Any] | None = None  # (key of the config it was built for, scene)
 
 
 def _scene_for(cfg_dict: dict[str, Any]) -> Any:
-    """One scene (one PyBullet client) per worker process, built once."""
+    """One scene (one PyBullet client) per process, built once per scene config."""
     global _SCENE
-    if _SCENE is None:
+    key = json.dumps([cfg_dict["scene"], sorted(cfg_dict["dataset"]["sets"])], sort_keys=True)
+    if _SCENE is None or _SCENE[0] != key:
         from nbv.config import ExperimentConfig, from_dict
         from nbv.sim.scene import Scene
 
+        if _SCENE is not None:
+            _SCENE[1].close()
         cfg = from_dict(ExperimentConfig, cfg_dict)
         mode = "robot" if "robot" in cfg.dataset.sets else "objects"
-        _SCENE = Scene(cfg.scene, mode=mode)
-    return _SCENE
+        _SCENE = (key, Scene(cfg.scene, mode=mode))
+    return _SCENE[1]
 
 
 def generate_chunk(cfg_dict: dict[str, Any], root: str, chunk: int) -> dict[str, int]:
