@@ -165,7 +165,12 @@ class ClassifierConfig:
     finetune_epochs: int = _f(0, "epochs for M_pre (0 = same as epochs)", lo=0)
     bf16: bool = _f(True, "bf16 autocast where the device supports it (training and inference)")
     device: str = _f("auto", "auto | cpu | cuda | cuda:N")
-    threads: int = _f(0, "torch CPU threads (0 = all cores)", lo=0)
+    threads: int = _f(
+        1,
+        "torch CPU threads (0 = all cores). 1 by default: with 2 threads on a 2-core machine a "
+        "train step became 16x slower whenever the other core was busy (docs/PERFORMANCE.md)",
+        lo=0,
+    )
 
 
 # ------------------------------------------------------------------------------ env, agent, eval

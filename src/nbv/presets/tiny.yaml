@@ -14,7 +14,6 @@ classifier:
   epochs: 2
   batch_size: 16
   bf16: false
-  threads: 1
 env:
   steps_per_episode: 5
 agent:
