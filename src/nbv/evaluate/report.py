@@ -187,7 +187,11 @@ def build_markdown(run: Path) -> str:
         ):
             if (run / "eval" / agent / fig).exists():
                 out.append(f"![{agent} {fig}](eval/{agent}/{fig})")
-        out += ["", "One seed: no confidence intervals (run several seeds to get them).", ""]
+        out += [
+            "",
+            "Brackets: 95 % bootstrap intervals over the start poses (one training seed; several seeds would also give the spread over training runs).",
+            "",
+        ]
 
     out += ["## 4. Wall time per stage", ""]
     timings = _load(run / "timings.json") or {}
