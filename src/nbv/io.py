@@ -48,6 +48,18 @@ def atomic_write_json(path: Path | str, obj: Any) -> None:
     )
 
 
+def atomic_write_csv(path: Path | str, rows: list[dict[str, Any]]) -> None:
+    """Rows of equal keys as CSV with a header."""
+    import csv
+    import io
+
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=list(rows[0]))
+    writer.writeheader()
+    writer.writerows(rows)
+    atomic_write_text(path, buf.getvalue())
+
+
 def atomic_save_npy(path: Path | str, array: np.ndarray) -> None:
     with atomic_open(path, "wb") as fh:
         np.save(fh, array, allow_pickle=False)

@@ -14,7 +14,7 @@ import numpy as np
 
 from nbv.config import ExperimentConfig
 from nbv.errors import ConfigError, DataError
-from nbv.io import atomic_write_json, atomic_write_text
+from nbv.io import atomic_write_csv, atomic_write_json, atomic_write_text
 
 #: Paper Table I (accuracy %, rows: model, columns: test set).
 PAPER_ACCURACY = {
@@ -306,7 +306,7 @@ def evaluate_agent(cfg: ExperimentConfig, run: Path, agent: str) -> dict[str, An
             )
             rows = rollout(policy, env, starts, e.steps, policy_name, progress=bar.update)
             bar.close()
-            _write_rows(pdir / "steps.csv", rows)
+            atomic_write_csv(pdir / "steps.csv", rows)
             table = {k: np.array([r[k] for r in rows]) for k in rows[0]}
             metrics = evaluate_episodes(to_episodes(table), env.n_classes)
             metrics["description"] = DESCRIPTIONS.get(policy_name, policy_name)
@@ -363,17 +363,6 @@ def _headline(m: dict[str, Any]) -> dict[str, Any]:
         "accuracy_fused": av["fused"][-1],
         "accuracy_fused_ci95": m.get("accuracy_vs_views_ci95", {}).get("fused", [[None, None]])[-1],
     }
-
-
-def _write_rows(path: Path, rows: list[dict[str, Any]]) -> None:
-    import csv
-    import io
-
-    buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=list(rows[0]))
-    w.writeheader()
-    w.writerows(rows)
-    atomic_write_text(path, buf.getvalue())
 
 
 def read_steps(path: Path) -> dict[str, np.ndarray]:

@@ -10,8 +10,6 @@ Layout of one agent: ``agents/<name>/``
 
 from __future__ import annotations
 
-import csv
-import io
 import json
 import time
 from collections.abc import Callable
@@ -23,7 +21,12 @@ import numpy as np
 
 from nbv.config import ExperimentConfig, save_config
 from nbv.errors import ConfigError, DataError
-from nbv.io import atomic_save_npz, atomic_save_with, atomic_write_json, atomic_write_text
+from nbv.io import (
+    atomic_save_npz,
+    atomic_save_with,
+    atomic_write_csv,
+    atomic_write_json,
+)
 from nbv.seeding import make_rng
 
 
@@ -216,7 +219,7 @@ def train_agent(
             }
         )
         model.logger.record("validation/mean_cdiff", mean)
-        _write_csv(out / "validation.csv", rows)
+        atomic_write_csv(out / "validation.csv", rows)
         if mean > best:
             best = mean
             atomic_save_with(out / "best_model.zip", lambda p: model.save(p))
@@ -289,14 +292,6 @@ def train_agent(
     atomic_write_json(out / "training.json", summary)
     validation_curves(run)
     return summary
-
-
-def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
-    buf = io.StringIO()
-    writer = csv.DictWriter(buf, fieldnames=list(rows[0]))
-    writer.writeheader()
-    writer.writerows(rows)
-    atomic_write_text(path, buf.getvalue())
 
 
 def check_agent_name(name: str) -> None:
