@@ -58,3 +58,20 @@ def test_targets_pass_and_fail_as_the_ratios_say():
     assert t["env_speedup_over_reference"]["pass"]  # 25x
     assert not t["two_envs_over_one"]["pass"]  # 1.33x
     assert t["two_workers_over_one"]["pass"]  # 1.9x
+
+
+def test_bench_cli_arguments_reach_the_harness(monkeypatch, tmp_path: Path):
+    import nbv.bench.harness as harness
+    from nbv.cli import main
+
+    seen = {}
+
+    def fake_run_bench(config, quick, run, log, endurance_steps):
+        seen.update(config=config, quick=quick, run=run, endurance=endurance_steps)
+        return {"targets": {}}
+
+    monkeypatch.setattr(harness, "run_bench", fake_run_bench)
+    out = tmp_path / "b.json"
+    assert main(["bench", "--quick", "--endurance", "50", "--json", str(out)]) == 0
+    assert seen == {"config": "quick", "quick": True, "run": None, "endurance": 50}
+    assert json.loads(out.read_text()) == {"targets": {}}

@@ -363,6 +363,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--quick", action="store_true", help="few repeats: checks the harness, not a measurement"
     )
+    p.add_argument(
+        "--endurance",
+        type=int,
+        default=0,
+        metavar="STEPS",
+        help="also run STEPS env steps in one process: memory growth, leaked PyBullet clients",
+    )
     p.add_argument("--config", default=None, help="preset or YAML (default: quick)")
     p.add_argument(
         "--run",

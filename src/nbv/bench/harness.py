@@ -332,15 +332,16 @@ def bench_training_loop(cfg: ExperimentConfig, steps: int, run: Path | None) -> 
 
 
 def bench_endurance(cfg: ExperimentConfig, steps: int, run: Path | None) -> dict[str, Any]:
-    """``steps`` env steps in one process (robot mode): memory growth, and PyBullet clients left
-    connected after 20 envs were made and closed."""
+    """``steps`` env steps in one process (objects mode, so that 100,000 steps take minutes, not
+    half an hour): memory growth, and PyBullet clients left connected after 20 envs were made and
+    closed."""
     from nbv.sim.world import import_pybullet
 
     def rss_mb() -> float:
         with open("/proc/self/statm") as fh:
             return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
 
-    env = _env_factory(_with(cfg, "scene.mode=robot"), run, 0)()
+    env = _env_factory(_with(cfg, "scene.mode=objects"), run, 0)()
     rng = np.random.default_rng(0)
     samples = []
     t = time.perf_counter()
