@@ -151,3 +151,19 @@ def test_delta_actions_move_relative(fake_classifier):
     _, _, _, _, info1 = env.step(np.zeros(7))
     assert np.allclose(info0["achieved_pose"], info1["achieved_pose"], atol=1e-9)
     env.close()
+
+
+def test_a_refused_pose_leaves_the_arm_and_the_view_unchanged(fake_classifier):
+    from nbv.geometry import axis_angle_to_quat
+
+    env = make(fake_classifier, "scene.mode=robot")
+    _, info0 = env.reset(seed=0)
+    before = env.render()
+    q = axis_angle_to_quat(np.array([0.0, 1.0, 0.0]), -np.pi / 2)  # approach axis back at the robot
+    _, _, _, _, info = env.step(np.concatenate([[1.0, 1.0, 1.0], q]))
+    assert not info["reachable"]
+    assert np.array_equal(info["achieved_pose"], info0["achieved_pose"])
+    assert np.array_equal(env.render(), before)
+    assert np.array_equal(info["probabilities"], info0["probabilities"])
+    assert info["position_error_m"] > 0.05
+    env.close()

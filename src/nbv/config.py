@@ -164,6 +164,12 @@ class ClassifierConfig:
     )
     finetune_epochs: int = _f(0, "epochs for M_pre (0 = same as epochs)", lo=0)
     bf16: bool = _f(True, "bf16 autocast where the device supports it (training and inference)")
+    inference: Literal["reference", "fp32", "bf16", "auto"] = _f(
+        "fp32",
+        "inference path of the env and evaluation: fp32 = BN folded + channels_last (arg-max "
+        "identical to float32 on the test set); bf16 is ~1.8x faster here but agreed with float32 "
+        "on only 97.8 % of the quick test set, below the 99.9 % required (docs/PERFORMANCE.md)",
+    )
     device: str = _f("auto", "auto | cpu | cuda | cuda:N")
     threads: int = _f(
         1,

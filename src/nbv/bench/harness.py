@@ -177,7 +177,9 @@ def _env_factory(cfg: ExperimentConfig, run: Path | None, rank: int) -> Callable
 
         torch.set_num_threads(1)
         n = len(make_object_set(cfg.scene.objects.set, count=cfg.scene.objects.count).names)
-        env = NextBestViewEnv(cfg, classifier=_Model.make(cfg, n, "auto", run), threads=1)
+        env = NextBestViewEnv(
+            cfg, classifier=_Model.make(cfg, n, cfg.classifier.inference, run), threads=1
+        )
         env.reset(seed=rank)
         return env
 
@@ -204,16 +206,29 @@ def bench_agreement(cfg: ExperimentConfig, run: Path) -> dict[str, Any]:
 def bench_env_step_breakdown(
     cfg: ExperimentConfig, steps: int, run: Path | None
 ) -> dict[str, float]:
-    """One env in this process: mean step time in robot mode, next to its parts."""
+    """One env in this process, robot mode, on actions the arm can reach (each step then moves,
+    renders and classifies): median step time, to set beside the sum of its parts. Also the mean
+    step time on uniformly random actions, of which most are refused as unreachable."""
+    from nbv.policies import pose_to_action
+
     env = _env_factory(_with(cfg, "scene.mode=robot"), run, 0)()
     try:
         rng = np.random.default_rng(0)
-        for _ in range(5):
+        scene = env.scene
+        poses = [p for p in scene.sample_poses(rng, 400) if not scene.arm.clearly_unreachable(p)]
+        reachable = [
+            pose_to_action(env, p) for p in poses if scene.move_to(p, warm_start=False).reachable
+        ]
+        env.reset(seed=0)
+        it = iter(range(10**9))
+        ms = _median_ms(lambda: env.step(reachable[next(it) % len(reachable)]), steps)
+        t = time.perf_counter()
+        for _ in range(steps):
             env.step(rng.uniform(-1, 1, 7))
-        ms = _median_ms(lambda: env.step(rng.uniform(-1, 1, 7)), steps, warmup=0)
+        mean_random = 1e3 * (time.perf_counter() - t) / steps
     finally:
         env.close()
-    return {"env_step_ms_robot": ms}
+    return {"env_step_ms_robot_reachable": ms, "env_step_ms_robot_random_mean": mean_random}
 
 
 def bench_sac(cfg: ExperimentConfig, updates: int) -> dict[str, float]:
@@ -451,13 +466,16 @@ def run_bench(
 def targets(r: dict[str, Any], cfg: ExperimentConfig) -> dict[str, Any]:
     """The performance targets as ratios measured in this run, each with pass/fail."""
     size = cfg.scene.camera.size_px
-    parts = r["ik_ms_warm"] + r[f"render_ms_robot_{size}px_with_mask"] + r["classifier_ms_b1_auto"]
-    if cfg.env.visible_fraction:
-        parts = (
-            r["ik_ms_warm"] + r[f"visible_fraction_ms_robot_{size}px"] + r["classifier_ms_b1_auto"]
-        )
+    render = "visible_fraction_ms_robot" if cfg.env.visible_fraction else "render_ms_robot"
+    render_key = (
+        f"{render}_{size}px" if cfg.env.visible_fraction else f"{render}_{size}px_with_mask"
+    )
+    parts = r["ik_ms_warm"] + r[render_key] + r[f"classifier_ms_b1_{cfg.classifier.inference}"]
     out = {
-        "env_step_over_parts": {"value": r["env_step_ms_robot"] / parts, "target": "<= 1.25"},
+        "env_step_over_parts": {
+            "value": r["env_step_ms_robot_reachable"] / parts,
+            "target": "<= 1.25",
+        },
         "env_speedup_over_reference": {
             "value": r["env_steps_per_s_robot_1env"] / r["reference_steps_per_s"],
             "target": ">= 20",

@@ -155,9 +155,18 @@ class NextBestViewEnv(gym.Env):
 
     # ------------------------------------------------------------------ observe
     def _look(self, pose: np.ndarray, warm_start: bool) -> None:
-        self._view = self.scene.view(
-            pose, visibility=self.cfg.env.visible_fraction, warm_start=warm_start
-        )
+        if self._view is not None and self._steps > 0:
+            # a pose the arm cannot reach is refused: the arm stays, the view is unchanged (no
+            # render, no classification, nothing new to fuse), and the reward is the penalty
+            result = self.scene.move_to(pose, warm_start=warm_start, refuse_unreachable=True)
+            if not result.reachable:
+                self._view = self._view._replace(pose=result)
+                return
+            self._view = self.scene.observe(result, visibility=self.cfg.env.visible_fraction)
+        else:
+            self._view = self.scene.view(
+                pose, visibility=self.cfg.env.visible_fraction, warm_start=warm_start
+            )
         self._probs = np.asarray(
             self.classifier.predict_proba(self._view.image[None])[0], dtype=np.float64
         )
@@ -304,6 +313,6 @@ def _load_classifier(
     return Predictor.from_checkpoint(
         classifier,
         device=cfg.classifier.device,
-        fast="auto" if cfg.classifier.bf16 else "fp32",
+        fast=cfg.classifier.inference,
         threads=threads,
     )

@@ -14,7 +14,7 @@ import numpy as np
 
 from nbv.config import SceneConfig
 from nbv.errors import ConfigError
-from nbv.geometry import normalize_quat, sample_poses
+from nbv.geometry import normalize_quat, quat_angle_deg, sample_poses
 from nbv.objects import ObjectSet, TriangleMesh, make_object_set
 from nbv.sim.arm import Arm, PoseResult
 from nbv.sim.camera import Camera
@@ -124,12 +124,33 @@ class Scene:
         """``n`` random poses in the action box (world frame), with the configured rotation sampler."""
         return sample_poses(rng, n, self.box_lo_m, self.box_hi_m, self.cfg.rotation_sampler)
 
-    def move_to(self, pose: np.ndarray, warm_start: bool = True) -> PoseResult:
-        """Put the object at ``pose``: via the arm's IK (robot mode) or directly (objects mode)."""
+    def move_to(
+        self, pose: np.ndarray, warm_start: bool = True, refuse_unreachable: bool = False
+    ) -> PoseResult:
+        """Put the object at ``pose``: via the arm's IK (robot mode) or directly (objects mode).
+
+        ``refuse_unreachable``: like a real controller, an arm that cannot reach the pose does not
+        move; the result reports the unchanged pose and its distance from the target. Poses the
+        reach test rules out are refused without solving (docs/SCENE.md). Otherwise the arm goes
+        to the closest pose the IK found.
+        """
         pose = np.asarray(pose, dtype=np.float64)
         target = np.concatenate([pose[:3], normalize_quat(pose[3:7])])
         if self.arm is None:
             result = PoseResult(target, target.copy(), 0.0, 0.0, True)
+        elif refuse_unreachable:
+            before_q, before = self.arm.joint_positions(), self.object_pose.copy()
+            solved: PoseResult | None = None
+            if not self.arm.clearly_unreachable(target):
+                solved = self.arm.move_to(target, warm_start)
+            if solved is not None and solved.reachable:
+                result = solved
+            else:
+                self.arm.set_joint_positions(before_q)
+                dp = float(np.linalg.norm(before[:3] - target[:3]))
+                result = PoseResult(
+                    target, before, dp, float(quat_angle_deg(before[3:], target[3:])), False
+                )
         else:
             result = self.arm.move_to(target, warm_start=warm_start)
         self._place_object(result.achieved)
@@ -174,7 +195,10 @@ class Scene:
 
     def view(self, pose: np.ndarray, visibility: bool = True, warm_start: bool = True) -> View:
         """Move to ``pose``, render, and measure whether the object is in view."""
-        result = self.move_to(pose, warm_start=warm_start)
+        return self.observe(self.move_to(pose, warm_start=warm_start), visibility)
+
+    def observe(self, result: PoseResult, visibility: bool = True) -> View:
+        """Render the scene as it is now (after ``result``), and measure the object's visibility."""
         if visibility:
             image, _, fraction = self.render_both()
         else:
