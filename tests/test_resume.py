@@ -138,3 +138,47 @@ def test_corrupted_chunk_and_checkpoint_give_clear_errors(reference: Path, tmp_p
     )
     assert proc.returncode == 2
     assert "last.pt" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_killed_evaluation_resumes_to_the_same_tables(reference: Path, tmp_path: Path):
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(reference, run)
+    run_nbv("agent", "train", "--agent", "agent4", "--run", str(run))
+    done = run / "eval" / "agent4"
+    killed = kill_when(
+        ["evaluate", "--agent", "agent4", "--run", str(run)],
+        lambda: len(list(done.glob("*/metrics.json"))) >= 2,
+    )
+    assert killed
+    run_nbv("evaluate", "--agent", "agent4", "--run", str(run))
+    first = (done / "summary.json").read_text()
+    shutil.rmtree(done)
+    run_nbv("evaluate", "--agent", "agent4", "--run", str(run))  # uninterrupted, same start poses
+    assert (done / "summary.json").read_text() == first
+
+
+def test_an_arm_that_cannot_reach_the_box_is_a_clear_error(tmp_path: Path):
+    proc = subprocess.run(
+        [
+            *NBV,
+            "dataset",
+            "generate",
+            "--run",
+            str(tmp_path / "r"),
+            "--config",
+            "tiny",
+            "--set",
+            "scene.box_min_m=[2.0, -0.05, -0.05]",
+            "--set",
+            "scene.box_max_m=[2.2, 0.05, 0.05]",
+            "--set",
+            "dataset.max_resample=5",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 2
+    assert "may not reach the action box" in proc.stderr and "Traceback" not in proc.stderr
