@@ -164,3 +164,22 @@ def test_agent_trains_with_two_subprocess_envs(tiny_run: Path):
     )
     training = json.loads((tiny_run / "agents" / "agent3" / "training.json").read_text())
     assert training["n_envs"] == 2 and training["steps"] >= 60
+
+
+def test_report_across_seeds_needs_the_same_study(tiny_run: Path, tmp_path: Path, capsys):
+    import shutil
+
+    import yaml
+
+    other = tmp_path / "seed1"
+    shutil.copytree(tiny_run, other)
+    cfg = yaml.safe_load((other / "config.yaml").read_text())
+    (other / "config.yaml").write_text(yaml.safe_dump({**cfg, "seed": 1}))
+    if not (tiny_run / "eval").exists():
+        assert main(["evaluate", "--agent", "agent4", "--run", str(tiny_run)]) == 0
+        shutil.copytree(tiny_run / "eval", other / "eval", dirs_exist_ok=True)
+    assert main(["report", "--run", str(tiny_run), "--seeds", str(other)]) == 0
+    assert "Across seeds" in (tiny_run / "report.md").read_text()
+    (other / "config.yaml").write_text(yaml.safe_dump({**cfg, "seed": 1, "name": "other"}))
+    assert main(["report", "--run", str(tiny_run), "--seeds", str(other)]) == 2
+    assert "not the same study" in capsys.readouterr().err

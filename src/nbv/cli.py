@@ -210,7 +210,7 @@ def cmd_report(args: argparse.Namespace) -> None:
     from nbv.study import write_report
 
     run, _ = _run(args)
-    md, page = write_report(run)
+    md, page = write_report(run, [Path(p) for p in args.seeds])
     print(f"wrote {md} and {page}")
 
 
@@ -353,6 +353,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("report", help="write report.md and report.html of a run")
     p.set_defaults(handler=cmd_report)
+    p.add_argument(
+        "--seeds",
+        nargs="*",
+        default=[],
+        metavar="RUN",
+        help="run folders of the same study with other seeds: adds confidence intervals over seeds",
+    )
     run_args(p)
 
     p = sub.add_parser(

@@ -27,10 +27,10 @@ from nbv.config import (
 from nbv.errors import ConfigError
 
 
-def _first_difference(a: Any, b: Any, prefix: str = "") -> str | None:
+def first_difference(a: Any, b: Any, prefix: str = "") -> str | None:
     if isinstance(a, dict) and isinstance(b, dict):
         for k in sorted(set(a) | set(b)):
-            d = _first_difference(a.get(k), b.get(k), f"{prefix}{k}.")
+            d = first_difference(a.get(k), b.get(k), f"{prefix}{k}.")
             if d:
                 return d
         return None
@@ -58,7 +58,7 @@ def open_run(
                 else from_dict(ExperimentConfig, apply_overrides(to_dict(cfg), overrides))
             )
             validate(given)
-            diff = _first_difference(to_dict(cfg), to_dict(given))
+            diff = first_difference(to_dict(cfg), to_dict(given))
             if diff:
                 raise ConfigError(
                     f"run folder {str(run)!r} was made with another config ({diff}); "

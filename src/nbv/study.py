@@ -397,10 +397,25 @@ def _best_pose_umap(
 
 
 # ----------------------------------------------------------------------------- report, reproduce
-def write_report(run: Path) -> tuple[Path, Path]:
-    from nbv.evaluate.report import write_report as _write
+def write_report(run: Path, seeds: list[Path] | None = None) -> tuple[Path, Path]:
+    import yaml
 
-    return _write(run)
+    from nbv.evaluate.report import write_report as _write
+    from nbv.run import first_difference
+
+    mine = yaml.safe_load((run / "config.yaml").read_text())
+    for other in seeds or []:
+        if not (other / "eval").is_dir() or not (other / "config.yaml").exists():
+            raise DataError(
+                f"--seeds: {str(other)!r} has no evaluation (run `nbv evaluate` there first)"
+            )
+        theirs = yaml.safe_load((other / "config.yaml").read_text())
+        diff = first_difference({**mine, "seed": 0}, {**theirs, "seed": 0})
+        if diff:
+            raise ConfigError(
+                f"--seeds: {str(other)!r} is not the same study with another seed ({diff})"
+            )
+    return _write(run, seeds)
 
 
 def reproduce(cfg: ExperimentConfig, run: Path) -> tuple[Path, Path]:

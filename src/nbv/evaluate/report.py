@@ -11,6 +11,8 @@ import re
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from nbv.io import atomic_write_text
 
 #: The paper's evaluation of agent 5 (robot mode, M_pre(S_robot), 10 steps), true-class confidence.
@@ -69,7 +71,36 @@ def _class_names(run: Path) -> list[str]:
     return list(manifest["class_names"]) if manifest else []
 
 
-def build_markdown(run: Path) -> str:
+def seed_table(runs: list[Path]) -> list[str]:
+    """Label-free accuracy (fused, after all views) per agent and policy across runs that differ
+    only in their seed: mean and a 95 % t-interval over the runs."""
+    from scipy import stats
+
+    by_key: dict[tuple[str, str], list[float]] = {}
+    for r in runs:
+        for summary_path in sorted((r / "eval").glob("*/summary.json")):
+            s = _load(summary_path)
+            for policy, h in s["policies"].items():
+                by_key.setdefault((s["agent"], policy), []).append(h["accuracy_fused"])
+    lines = [
+        f"Accuracy % after all views, fused probabilities (label-free), over {len(runs)} runs "
+        "(seeds): mean [95 % t-interval].",
+        "",
+        "| agent | policy | runs | mean [95 % CI] |",
+        "|---|---|---|---|",
+    ]
+    for (agent, policy), vals in sorted(by_key.items()):
+        v = np.array(vals)
+        if len(v) > 1:
+            half = stats.t.ppf(0.975, len(v) - 1) * v.std(ddof=1) / np.sqrt(len(v))
+            cell = f"{100 * v.mean():.1f} [{100 * (v.mean() - half):.1f}, {100 * (v.mean() + half):.1f}]"
+        else:
+            cell = f"{100 * v.mean():.1f}"
+        lines.append(f"| {agent} | {policy} | {len(v)} | {cell} |")
+    return lines + [""]
+
+
+def build_markdown(run: Path, seeds: list[Path] | None = None) -> str:
     cfg_text = (run / "config.yaml").read_text() if (run / "config.yaml").exists() else ""
     preset = re.search(r"^name: (.*)$", cfg_text, re.M)
     name = preset.group(1) if preset else run.name
@@ -193,6 +224,9 @@ def build_markdown(run: Path) -> str:
             "",
         ]
 
+    if seeds:
+        out += ["### Across seeds", "", *seed_table([run, *seeds])]
+
     out += ["## 4. Wall time per stage", ""]
     timings = _load(run / "timings.json") or {}
     if timings:
@@ -230,8 +264,9 @@ def markdown_to_html(md: str, run: Path) -> str:
     )
 
 
-def write_report(run: Path) -> tuple[Path, Path]:
-    md = build_markdown(run)
+def write_report(run: Path, seeds: list[Path] | None = None) -> tuple[Path, Path]:
+    """``seeds``: other run folders of the same study with other seeds (confidence intervals)."""
+    md = build_markdown(run, seeds)
     atomic_write_text(run / "report.md", md)
     atomic_write_text(run / "report.html", markdown_to_html(md, run))
     return run / "report.md", run / "report.html"
