@@ -169,12 +169,6 @@ def generate_chunk(cfg_dict: dict[str, Any], root: str, chunk: int) -> dict[str,
     return stats
 
 
-def _init_worker() -> None:
-    import torch  # noqa: F401  (not used here; keep any accidental import single-threaded)
-
-    torch.set_num_threads(1)
-
-
 # ----------------------------------------------------------------------------- driver
 def chunk_done(layout: Layout, chunk: int) -> bool:
     path = layout.meta(chunk)
@@ -219,7 +213,7 @@ def generate_image_sets(
                     progress(done, total)
         else:
             ctx = multiprocessing.get_context("spawn")
-            with ProcessPoolExecutor(n_workers, mp_context=ctx, initializer=_init_worker) as pool:
+            with ProcessPoolExecutor(n_workers, mp_context=ctx) as pool:
                 pending = {pool.submit(generate_chunk, cfg_dict, str(layout.root), c) for c in todo}
                 while pending:
                     finished, pending = wait(pending, return_when=FIRST_COMPLETED)
