@@ -491,6 +491,13 @@ def load_config(
     return cfg
 
 
+def with_overrides(cfg: ExperimentConfig, *overrides: str) -> ExperimentConfig:
+    """``cfg`` with ``key.path=value`` overrides applied, checked like a loaded config."""
+    new = from_dict(ExperimentConfig, apply_overrides(to_dict(cfg), overrides))
+    validate(new)
+    return new
+
+
 def validate(cfg: ExperimentConfig) -> None:
     """Checks that involve more than one field."""
     s = cfg.dataset.split

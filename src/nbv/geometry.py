@@ -36,11 +36,6 @@ def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     )
 
 
-def quat_conjugate(q: np.ndarray) -> np.ndarray:
-    q = np.asarray(q, dtype=np.float64)
-    return q * np.array([-1.0, -1.0, -1.0, 1.0])
-
-
 def quat_angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray | float:
     """Angle of the rotation between two orientations, in [0, 180] degrees."""
     a, b = normalize_quat(a), normalize_quat(b)

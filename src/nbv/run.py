@@ -15,7 +15,6 @@ import yaml
 
 from nbv.config import (
     ExperimentConfig,
-    apply_overrides,
     deep_merge,
     from_dict,
     load_config,
@@ -23,6 +22,7 @@ from nbv.config import (
     save_config,
     to_dict,
     validate,
+    with_overrides,
 )
 from nbv.errors import ConfigError
 
@@ -52,11 +52,7 @@ def open_run(
         cfg = from_dict(ExperimentConfig, data)
         validate(cfg)
         if config is not None or overrides:
-            given = (
-                load_config(config, overrides)
-                if config
-                else from_dict(ExperimentConfig, apply_overrides(to_dict(cfg), overrides))
-            )
+            given = load_config(config, overrides) if config else with_overrides(cfg, *overrides)
             validate(given)
             diff = first_difference(to_dict(cfg), to_dict(given))
             if diff:

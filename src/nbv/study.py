@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from nbv.config import ExperimentConfig
+from nbv.config import ExperimentConfig, with_overrides
 from nbv.errors import ConfigError, DataError
 from nbv.io import atomic_write_csv, atomic_write_json, atomic_write_text
 
@@ -198,7 +198,6 @@ def agent_config(
     """The run's config with an agent preset (agent1..agent5) on top, optionally with another
     observation; returns the agent's folder name (``agent4`` or ``agent4-deployable``)."""
     from nbv.agent.sac import check_agent_name
-    from nbv.config import apply_overrides, from_dict, to_dict
     from nbv.run import overlay
 
     base, _, suffix = agent.partition("-")
@@ -210,7 +209,7 @@ def agent_config(
         changes = [f"env.observation={observation}"]
         if acfg.agent.init_from:  # agent5 starts from agent4 with the same observation
             changes.append(f"agent.init_from={acfg.agent.init_from}-{observation}")
-        acfg = from_dict(ExperimentConfig, apply_overrides(to_dict(acfg), changes))
+        acfg = with_overrides(acfg, *changes)
         name = f"{base}-{observation}"
     return name, acfg
 
@@ -228,11 +227,7 @@ def train_agent(
 
     name, acfg = agent_config(cfg, agent, observation)
     if n_envs:
-        from nbv.config import apply_overrides, from_dict, to_dict
-
-        acfg = from_dict(
-            ExperimentConfig, apply_overrides(to_dict(acfg), [f"agent.n_envs={n_envs}"])
-        )
+        acfg = with_overrides(acfg, f"agent.n_envs={n_envs}")
     t0 = time.perf_counter()
     summary = _train(acfg, run, name, log=log)
     record_time(run, f"agent_{name}", time.perf_counter() - t0)
@@ -245,7 +240,6 @@ def evaluate_agent(cfg: ExperimentConfig, run: Path, agent: str) -> dict[str, An
     from tqdm import tqdm
 
     from nbv.agent.sac import agent_dir, validation_starts
-    from nbv.config import apply_overrides, from_dict, to_dict
     from nbv.env import NextBestViewEnv
     from nbv.evaluate import plots
     from nbv.evaluate.metrics import evaluate_episodes, to_episodes
@@ -255,24 +249,17 @@ def evaluate_agent(cfg: ExperimentConfig, run: Path, agent: str) -> dict[str, An
 
     name, acfg = agent_config(cfg, agent)
     # the paper's evaluation: fixed-length episodes, no stopping rule
-    acfg = from_dict(
-        ExperimentConfig, apply_overrides(to_dict(acfg), ["env.confidence_threshold=0.0"])
-    )
+    acfg = with_overrides(acfg, "env.confidence_threshold=0.0")
     out = run / "eval" / name
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     env = NextBestViewEnv(acfg, run=run, threads=1)
     e = acfg.eval
     try:
-        eval_cfg = from_dict(
-            ExperimentConfig,
-            apply_overrides(
-                to_dict(acfg),
-                [
-                    f"agent.val_episodes_per_object={e.episodes_per_object}",
-                    f"seed={acfg.seed + 7919}",
-                ],
-            ),
+        eval_cfg = with_overrides(
+            acfg,
+            f"agent.val_episodes_per_object={e.episodes_per_object}",
+            f"seed={acfg.seed + 7919}",
         )
         starts = validation_starts(eval_cfg, env.n_classes, out / "starts.npz")
         results: dict[str, Any] = {}

@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from nbv.config import ExperimentConfig, apply_overrides, from_dict, load_config, to_dict
+from nbv.config import ExperimentConfig, load_config, with_overrides
 
 
 def _median_ms(fn: Callable[..., Any], repeats: int, warmup: int = 2) -> float:
@@ -30,10 +30,6 @@ def _median_ms(fn: Callable[..., Any], repeats: int, warmup: int = 2) -> float:
         fn()
         times.append(time.perf_counter() - t)
     return 1e3 * statistics.median(times)
-
-
-def _with(cfg: ExperimentConfig, *overrides: str) -> ExperimentConfig:
-    return from_dict(ExperimentConfig, apply_overrides(to_dict(cfg), list(overrides)))
 
 
 class _Model:
@@ -151,7 +147,7 @@ def bench_env(cfg: ExperimentConfig, mode: str, n_envs: int, steps: int, run: Pa
     """Environment steps per second (random actions) with ``n_envs`` subprocess envs."""
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
-    ecfg = _with(cfg, f"scene.mode={mode}")
+    ecfg = with_overrides(cfg, f"scene.mode={mode}")
     fns = [_env_factory(ecfg, run, i) for i in range(n_envs)]
     vec = SubprocVecEnv(fns, start_method="spawn") if n_envs > 1 else DummyVecEnv(fns)
     try:
@@ -211,7 +207,7 @@ def bench_env_step_breakdown(
     step time on uniformly random actions, of which most are refused as unreachable."""
     from nbv.policies import pose_to_action
 
-    env = _env_factory(_with(cfg, "scene.mode=robot"), run, 0)()
+    env = _env_factory(with_overrides(cfg, "scene.mode=robot"), run, 0)()
     try:
         rng = np.random.default_rng(0)
         scene = env.scene
@@ -287,7 +283,7 @@ def bench_generation(cfg: ExperimentConfig, tmp: Path, workers: int) -> float:
     from nbv.data.generate import generate_image_sets
 
     n_cls = 18 if cfg.scene.objects.count == 0 else cfg.scene.objects.count
-    g = _with(
+    g = with_overrides(
         cfg,
         f"dataset.poses={max(10, 8 * workers * max(1, cfg.dataset.chunk_size // n_cls))}",
         f"dataset.workers={workers}",
@@ -314,7 +310,7 @@ def bench_classifier_training(cfg: ExperimentConfig, images: int) -> float:
     rng = np.random.default_rng(0)
     x = rng.integers(0, 256, (images, size, size, 3), dtype=np.uint8)
     y = np.arange(images) % 3
-    c = _with(cfg, "classifier.epochs=2", "classifier.patience=0").classifier
+    c = with_overrides(cfg, "classifier.epochs=2", "classifier.patience=0").classifier
     with tempfile.TemporaryDirectory() as d:
         res = train_classifier(x, y, x[:32], y[:32], 3, c, Path(d), seed=0, log=lambda m: None)
     return 2 * images / res.seconds
@@ -326,7 +322,7 @@ def bench_training_loop(cfg: ExperimentConfig, steps: int, run: Path | None) -> 
     from stable_baselines3 import SAC
 
     torch.set_num_threads(1)
-    env = _env_factory(_with(cfg, "scene.mode=objects"), run, 0)()
+    env = _env_factory(with_overrides(cfg, "scene.mode=objects"), run, 0)()
     try:
         a = cfg.agent
         model = SAC(
@@ -356,7 +352,7 @@ def bench_endurance(cfg: ExperimentConfig, steps: int, run: Path | None) -> dict
         with open("/proc/self/statm") as fh:
             return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
 
-    env = _env_factory(_with(cfg, "scene.mode=objects"), run, 0)()
+    env = _env_factory(with_overrides(cfg, "scene.mode=objects"), run, 0)()
     rng = np.random.default_rng(0)
     samples = []
     t = time.perf_counter()
@@ -373,7 +369,7 @@ def bench_endurance(cfg: ExperimentConfig, steps: int, run: Path | None) -> dict
     p = import_pybullet()
     ids = []
     for k in range(20):
-        e = _env_factory(_with(cfg, "scene.mode=objects"), run, k)()
+        e = _env_factory(with_overrides(cfg, "scene.mode=objects"), run, k)()
         ids.append(e.unwrapped.scene.world.id if hasattr(e, "unwrapped") else e.scene.world.id)
         e.close()
     leaked = sum(1 for i in ids if p.isConnected(physicsClientId=i))
@@ -422,7 +418,7 @@ def run_bench(
 
     cfg = load_config(config)
     if quick:
-        cfg = _with(cfg, "scene.objects.count=3", "dataset.chunk_size=16")
+        cfg = with_overrides(cfg, "scene.objects.count=3", "dataset.chunk_size=16")
     reps = 5 if quick else 50
     env_steps = 10 if quick else 200
     result: dict[str, Any] = {
