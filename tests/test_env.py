@@ -65,10 +65,10 @@ def test_info_and_episode_structure(fake_classifier):
         "cdiff",
         "achieved_pose",
         "position_error_m",
-        "visible_fraction",
         "in_view",
     ):
         assert key in info
+    assert "visible_fraction" not in info  # off by default: it costs a second render
     assert info["step"] == 0
     rewards, truncs = [], []
     for _ in range(3):
@@ -82,6 +82,30 @@ def test_info_and_episode_structure(fake_classifier):
     # objects are cycled ascending
     seen = [env.reset()[1]["true_class"] for _ in range(4)]
     assert seen == [1, 2, 0, 1]
+    env.close()
+
+
+def test_visible_fraction_is_reported_when_asked(fake_classifier):
+    env = make(fake_classifier, "env.visible_fraction=true")
+    _, info = env.reset(seed=0)
+    assert 0.0 < info["visible_fraction"] <= 1.0  # start poses are in view
+    env.close()
+
+
+def test_step_refuses_poses_without_restarts_by_default(fake_classifier, monkeypatch):
+    env = make(fake_classifier)
+    env.reset(seed=0)
+    seen = []
+    real = env.scene.arm.move_to
+
+    def spy(pose, warm_start=True, restarts=None):
+        seen.append(restarts)
+        return real(pose, warm_start, restarts)
+
+    monkeypatch.setattr(env.scene.arm, "move_to", spy)
+    for _ in range(20):
+        env.step(env.action_space.sample())
+    assert seen and set(seen) == {0}
     env.close()
 
 

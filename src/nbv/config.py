@@ -71,6 +71,11 @@ class ArmConfig:
     ik_outer_iterations: int = _f(10, "outer IK loop: solve, set joints, measure, repeat", lo=1)
     ik_inner_iterations: int = _f(100, "PyBullet IK iterations per solve", lo=1)
     ik_residual_m: float = _f(1e-5, "PyBullet IK residual threshold", lo=0.0)
+    ik_restarts: int = _f(
+        3,
+        "random restarts after the current and home configurations miss (image sets, start poses)",
+        lo=0,
+    )
     position_tolerance_m: float = _f(1e-3, "a pose counts as reached within this", lo=0.0)
     orientation_tolerance_deg: float = _f(0.5, "a pose counts as reached within this", lo=0.0)
 
@@ -216,7 +221,16 @@ class EnvConfig:
         hi=1.0,
     )
     visible_fraction: bool = _f(
-        True, "measure the visible fraction of the object each step (one small extra render)"
+        False,
+        "report info['visible_fraction'] each step (a second render and two segmentation masks, "
+        "~0.8 ms at 64 px); off: NaN",
+    )
+    step_ik_restarts: int = _f(
+        0,
+        "random IK restarts for a step's pose before it is refused as unreachable (start poses "
+        "use scene.arm.ik_restarts); each costs 2-5 ms on a pose the arm cannot reach and they "
+        "rescue ~0.5 % of reachable poses",
+        lo=0,
     )
 
 

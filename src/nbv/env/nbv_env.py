@@ -158,7 +158,12 @@ class NextBestViewEnv(gym.Env):
         if self._view is not None and self._steps > 0:
             # a pose the arm cannot reach is refused: the arm stays, the view is unchanged (no
             # render, no classification, nothing new to fuse), and the reward is the penalty
-            result = self.scene.move_to(pose, warm_start=warm_start, refuse_unreachable=True)
+            result = self.scene.move_to(
+                pose,
+                warm_start=warm_start,
+                refuse_unreachable=True,
+                restarts=self.cfg.env.step_ik_restarts,
+            )
             if not result.reachable:
                 self._view = self._view._replace(pose=result)
                 return
@@ -202,7 +207,7 @@ class NextBestViewEnv(gym.Env):
     def _get_info(self) -> dict[str, Any]:
         assert self._view is not None
         v = self._view
-        return {
+        info = {
             "true_class": self._object,
             "predicted_class": int(np.argmax(self._probs)),
             "probabilities": self._probs.astype(np.float32),
@@ -215,9 +220,11 @@ class NextBestViewEnv(gym.Env):
             "orientation_error_deg": v.pose.orientation_error_deg,
             "reachable": v.pose.reachable,
             "in_view": v.in_view,
-            "visible_fraction": v.visible_fraction,
             "step": self._steps,
         }
+        if self.cfg.env.visible_fraction:
+            info["visible_fraction"] = v.visible_fraction
+        return info
 
     # ------------------------------------------------------------------ gym API
     def _next_object(self) -> int:
@@ -230,8 +237,12 @@ class NextBestViewEnv(gym.Env):
 
     def start_pose(self) -> np.ndarray:
         """A random start pose the arm reaches and where the object is fully in view."""
+        arm = self.scene.arm
         for _ in range(200):
             pose = self.scene.sample_poses(self.np_random, 1)[0]
+            # cheap tests first (a projection, a distance): IK only for poses that can qualify
+            if not self.scene.in_view(pose) or (arm is not None and arm.clearly_unreachable(pose)):
+                continue
             result = self.scene.move_to(pose, warm_start=False)
             if result.reachable and self.scene.in_view():
                 return result.commanded

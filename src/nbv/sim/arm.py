@@ -22,6 +22,10 @@ from nbv.errors import ConfigError
 from nbv.geometry import normalize_quat, quat_angle_deg, quat_to_matrix
 from nbv.sim.world import World, c_stdout_to_stderr
 
+# a start whose error shrinks by less than 10 % in one solve is dropped (measured on 700 poses:
+# 0.98 -> 0.9 refuses 1 more of 584 reachable poses and makes a refusal 35 % cheaper)
+_STAGNATION = 0.9
+
 KINOVA_DATA = Path(__file__).with_name("j2s7s300.json")
 
 #: Bundled PyBullet arms: URDF inside pybullet_data, end-effector link, home angles, base pose.
@@ -255,13 +259,15 @@ class Arm:
             float(quat_angle_deg(pose[3:], target[3:])),
         )
 
-    def move_to(self, pose: np.ndarray, warm_start: bool = True) -> PoseResult:
+    def move_to(
+        self, pose: np.ndarray, warm_start: bool = True, restarts: int | None = None
+    ) -> PoseResult:
         """Move the end effector to ``pose`` (x, y, z, qx, qy, qz, qw); report what was achieved.
 
         ``warm_start`` starts from the current joints (continuity within an episode); otherwise
         from the home pose, so the result depends on the pose alone (reproducible image sets).
-        Restarts from the home pose and from a fixed list of random configurations follow when
-        the first solve misses the tolerance.
+        Restarts from the home pose and from a fixed list of ``restarts`` random configurations
+        (default ``ik_restarts``) follow when the first solve misses the tolerance.
         """
         cfg = self.cfg
         target = np.concatenate([np.asarray(pose[:3], dtype=np.float64), normalize_quat(pose[3:7])])
@@ -271,7 +277,7 @@ class Arm:
         starts.append(self.home)
         if not self.clearly_unreachable(target):  # restarts only where they can help
             rng = np.random.default_rng(12345)  # fixed: the same pose always gets the same restarts
-            for _ in range(3):
+            for _ in range(cfg.ik_restarts if restarts is None else restarts):
                 starts.append(rng.uniform(lo[self.arm_dofs], hi[self.arm_dofs]))
         best: tuple[float, np.ndarray, np.ndarray, float, float] | None = None
         for start in starts:
@@ -304,7 +310,7 @@ class Arm:
                     best = (score, q.copy(), achieved, dp, dr)
                 if dp <= cfg.position_tolerance_m and dr <= cfg.orientation_tolerance_deg:
                     break
-                if score > 0.98 * previous:  # stagnated: this start will not get there
+                if score > _STAGNATION * previous:  # stagnated: this start will not get there
                     break
                 previous = score
             if (

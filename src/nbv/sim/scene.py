@@ -125,14 +125,19 @@ class Scene:
         return sample_poses(rng, n, self.box_lo_m, self.box_hi_m, self.cfg.rotation_sampler)
 
     def move_to(
-        self, pose: np.ndarray, warm_start: bool = True, refuse_unreachable: bool = False
+        self,
+        pose: np.ndarray,
+        warm_start: bool = True,
+        refuse_unreachable: bool = False,
+        restarts: int | None = None,
     ) -> PoseResult:
         """Put the object at ``pose``: via the arm's IK (robot mode) or directly (objects mode).
 
         ``refuse_unreachable``: like a real controller, an arm that cannot reach the pose does not
         move; the result reports the unchanged pose and its distance from the target. Poses the
         reach test rules out are refused without solving (docs/SCENE.md). Otherwise the arm goes
-        to the closest pose the IK found.
+        to the closest pose the IK found. ``restarts``: random IK restarts (default
+        ``scene.arm.ik_restarts``).
         """
         pose = np.asarray(pose, dtype=np.float64)
         target = np.concatenate([pose[:3], normalize_quat(pose[3:7])])
@@ -142,7 +147,7 @@ class Scene:
             before_q, before = self.arm.joint_positions(), self.object_pose.copy()
             solved: PoseResult | None = None
             if not self.arm.clearly_unreachable(target):
-                solved = self.arm.move_to(target, warm_start)
+                solved = self.arm.move_to(target, warm_start, restarts)
             if solved is not None and solved.reachable:
                 result = solved
             else:
@@ -152,7 +157,7 @@ class Scene:
                     target, before, dp, float(quat_angle_deg(before[3:], target[3:])), False
                 )
         else:
-            result = self.arm.move_to(target, warm_start=warm_start)
+            result = self.arm.move_to(target, warm_start=warm_start, restarts=restarts)
         self._place_object(result.achieved)
         return result
 
@@ -161,15 +166,16 @@ class Scene:
             self.arm.reset_home()
 
     # ------------------------------------------------------------------ observing
-    def object_points_world(self) -> np.ndarray:
+    def object_points_world(self, pose: np.ndarray | None = None) -> np.ndarray:
+        """The object's mesh vertices in the world, at its current pose or at ``pose``."""
         from nbv.geometry import transform_points
 
-        return transform_points(
-            self._points[self.object_index], self.object_pose[:3], self.object_pose[3:7]
-        )
+        pose = self.object_pose if pose is None else np.asarray(pose, dtype=np.float64)
+        return transform_points(self._points[self.object_index], pose[:3], pose[3:7])
 
-    def in_view(self) -> bool:
-        return self.camera.fully_in_view(self.object_points_world())
+    def in_view(self, pose: np.ndarray | None = None) -> bool:
+        """Whether the object, where it is now or at ``pose``, lies fully inside the image."""
+        return self.camera.fully_in_view(self.object_points_world(pose))
 
     def render(self) -> np.ndarray:
         return self.camera.render().rgb
