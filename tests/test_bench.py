@@ -24,6 +24,9 @@ def test_bench_quick_mode_produces_every_figure(tmp_path: Path):
         "env_steps_per_s_robot_1env",
         "env_steps_per_s_objects_1env",
         "env_steps_per_s_robot_2env",
+        "env_steps_per_s_robot_2env_batched",
+        "env_steps_per_s_robot_1env_reachable",
+        "env_steps_per_s_robot_2env_reachable",
         "sac_updates_per_s",
         "training_steps_per_s_objects",
         "classifier_training_images_per_s",
@@ -44,13 +47,15 @@ def test_targets_pass_and_fail_as_the_ratios_say():
     cfg = load_config("quick")
     r = {
         "ik_ms_warm": 1.0,
-        "render_ms_robot_64px_with_mask": 1.0,
+        "render_ms_robot_64px": 2.0,
         "visible_fraction_ms_robot_64px": 2.0,
         "classifier_ms_b1_fp32": 2.0,
         "env_step_ms_robot_reachable": 6.0,
         "env_steps_per_s_robot_1env": 150.0,
         "reference_steps_per_s": 6.0,
         "env_steps_per_s_robot_2env": 200.0,
+        "env_steps_per_s_robot_1env_reachable": 100.0,
+        "env_steps_per_s_robot_2env_reachable": 170.0,
         "generation_images_per_s_1worker": 100.0,
         "generation_images_per_s_2workers": 190.0,
     }
@@ -58,6 +63,8 @@ def test_targets_pass_and_fail_as_the_ratios_say():
     assert t["env_step_over_parts"]["value"] == 6.0 / 5.0 and t["env_step_over_parts"]["pass"]
     assert t["env_speedup_over_reference"]["pass"]  # 25x
     assert not t["two_envs_over_one"]["pass"]  # 1.33x
+    assert not t["env_speedup_over_reference_reachable"]["pass"]  # 16.7x
+    assert t["two_envs_over_one_reachable"]["pass"]  # 1.7x
     assert t["two_workers_over_one"]["pass"]  # 1.9x
 
 

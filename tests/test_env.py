@@ -191,3 +191,53 @@ def test_a_refused_pose_leaves_the_arm_and_the_view_unchanged(fake_classifier):
     assert np.array_equal(info["probabilities"], info0["probabilities"])
     assert info["position_error_m"] > 0.05
     env.close()
+
+
+def test_two_phase_step_matches_step(fake_classifier):
+    a, b = make(fake_classifier), make(fake_classifier)
+    oa, _ = a.reset(seed=3)
+    image = b.begin_reset(seed=3)
+    ob, _ = b.end_reset(fake_classifier.predict_proba(image[None])[0])
+    assert np.array_equal(oa, ob)
+    rng = np.random.default_rng(0)
+    refused = 0
+    for _ in range(12):
+        action = rng.uniform(-1, 1, 7)
+        ra = a.step(action)
+        image = b.begin_step(action)
+        refused += image is None
+        rb = b.end_step(None if image is None else fake_classifier.predict_proba(image[None])[0])
+        assert np.array_equal(ra[0], rb[0]) and ra[1:4] == rb[1:4]
+        if ra[3]:
+            a.reset()
+            b.end_reset(fake_classifier.predict_proba(b.begin_reset()[None])[0])
+    assert refused > 0  # random robot-mode actions: some poses are refused without a render
+    a.close()
+    b.close()
+
+
+def test_two_phase_calls_out_of_order_fail_clearly(fake_classifier):
+    env = make(fake_classifier)
+    with pytest.raises(RuntimeError, match="reset"):
+        env.begin_step(np.zeros(7))
+    env.begin_reset(seed=0)
+    with pytest.raises(RuntimeError, match="reset"):
+        env.begin_step(np.zeros(7))  # the reset is not finished
+    with pytest.raises(ValueError, match="probabilities"):
+        env.end_reset(None)
+    env.reset(seed=0)
+    with pytest.raises(RuntimeError, match="end_step"):
+        env.end_step(None)
+    env.begin_step(np.zeros(7))
+    with pytest.raises(RuntimeError, match="end_step"):
+        env.begin_step(np.zeros(7))
+    env.close()
+
+
+def test_deferred_classifier_refuses_a_plain_step():
+    from nbv.env import DeferredClassifier
+
+    env = NextBestViewEnv(load_config("tiny"), classifier=DeferredClassifier())
+    with pytest.raises(RuntimeError, match="BatchedVecEnv"):
+        env.reset(seed=0)
+    env.close()

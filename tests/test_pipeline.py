@@ -183,3 +183,44 @@ def test_report_across_seeds_needs_the_same_study(tiny_run: Path, tmp_path: Path
     (other / "config.yaml").write_text(yaml.safe_dump({**cfg, "seed": 1, "name": "other"}))
     assert main(["report", "--run", str(tiny_run), "--seeds", str(other)]) == 2
     assert "not the same study" in capsys.readouterr().err
+
+
+def test_batched_vec_env_matches_subprocess_envs_and_trains(tiny_run: Path):
+    """Views classified in one batch in the main process give the same transitions as envs
+    that classify their own views; SAC trains on it (VecMonitor adds the episode statistics)."""
+    from stable_baselines3 import SAC
+    from stable_baselines3.common.vec_env import SubprocVecEnv
+
+    from nbv.agent.sac import make_env_fn, make_vec_env
+    from nbv.config import load_config, with_overrides
+
+    cfg = with_overrides(load_config(str(tiny_run / "config.yaml")), "agent.n_envs=2")
+    plain = SubprocVecEnv([make_env_fn(cfg, tiny_run, 7 + 1000 * i) for i in range(2)], "spawn")
+    batched = make_vec_env(with_overrides(cfg, "agent.vec_env=batched"), tiny_run, 7)
+    try:
+        assert type(batched.venv).__name__ == "BatchedVecEnv"
+        plain.seed(11)
+        batched.seed(11)
+        assert np.allclose(plain.reset(), batched.reset(), atol=1e-6)
+        rng = np.random.default_rng(0)
+        dones = 0
+        for _ in range(12):  # tiny: 5 steps per episode, so this crosses two auto-resets
+            actions = rng.uniform(-1, 1, (2, 7)).astype(np.float32)
+            oa, ra, da, ia = plain.step(actions)
+            ob, rb, db, ib = batched.step(actions)
+            assert np.allclose(oa, ob, atol=1e-6) and np.allclose(ra, rb, atol=1e-5)
+            assert np.array_equal(da, db)
+            for x, y in zip(ia, ib, strict=True):
+                assert x["true_class"] == y["true_class"]
+                if "terminal_observation" in x:
+                    assert np.allclose(
+                        x["terminal_observation"], y["terminal_observation"], atol=1e-6
+                    )
+            dones += int(da.sum())
+        assert dones == 4
+        model = SAC("MlpPolicy", batched, learning_starts=10, batch_size=8, device="cpu", seed=0)
+        model.learn(30)
+        assert model.num_timesteps >= 30 and len(model.ep_info_buffer) > 0
+    finally:
+        plain.close()
+        batched.close()

@@ -252,6 +252,12 @@ class AgentConfig:
     target_entropy: str = _f("auto", "target entropy: auto | a number")
     net_arch: tuple[int, ...] = _f((64, 64), "MLP hidden sizes (paper: [64, 64])")
     n_envs: int = _f(1, "parallel environments (subprocesses when > 1)", lo=1)
+    vec_env: Literal["auto", "subprocess", "batched"] = _f(
+        "auto",
+        "with n_envs > 1: subprocess = each worker classifies its own views (faster on a CPU); "
+        "batched = workers render, one batched forward here (for a GPU); auto = batched when "
+        "the classifier runs on CUDA",
+    )
     init_from: str = _f("", "start from this agent's best weights (agent5: agent4)")
     val_every_steps: int = _f(18_000, "validation interval (steps)", lo=1)
     val_episodes_per_object: int = _f(5, "validation episodes per object", lo=1)

@@ -143,17 +143,63 @@ def bench_reference_step(cfg: ExperimentConfig, repeats: int) -> dict[str, Any]:
     return {"reference_step_ms": ms, "reference_steps_per_s": 1e3 / ms}
 
 
-def bench_env(cfg: ExperimentConfig, mode: str, n_envs: int, steps: int, run: Path | None) -> float:
-    """Environment steps per second (random actions) with ``n_envs`` subprocess envs."""
+def reachable_actions(cfg: ExperimentConfig, n: int, seed: int = 0) -> np.ndarray:
+    """``n`` absolute-mode actions whose poses the arm reaches from its home pose (so a warm-started
+    step, which also tries the home pose, reaches them too): every step on them moves, renders and
+    classifies, like most steps of a trained agent."""
+    from types import SimpleNamespace
+
+    from nbv.policies import pose_to_action
+    from nbv.sim.scene import Scene
+
+    out: list[np.ndarray] = []
+    rng = np.random.default_rng(seed)
+    with Scene(with_overrides(cfg, "scene.mode=robot").scene) as scene:
+        scene.set_object(0)
+        assert scene.arm is not None
+        while len(out) < n:
+            for pose in scene.sample_poses(rng, 4 * n):
+                if scene.arm.clearly_unreachable(pose):
+                    continue
+                if scene.move_to(pose, warm_start=False, restarts=0).reachable:
+                    out.append(pose_to_action(SimpleNamespace(scene=scene), pose))
+    return np.stack(out[:n])
+
+
+def bench_env(
+    cfg: ExperimentConfig,
+    mode: str,
+    n_envs: int,
+    steps: int,
+    run: Path | None,
+    reachable: np.ndarray | None = None,
+    batched: bool = False,
+) -> float:
+    """Environment steps per second with ``n_envs`` subprocess envs, on uniformly random actions
+    (most of which a robot-mode env refuses cheaply as unreachable) or, if given, on
+    ``reachable`` actions (picked at random). ``batched``: a :class:`~nbv.env.BatchedVecEnv`
+    (workers render, this process classifies all views in one forward)."""
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
+    from nbv.env import BatchedVecEnv
+
     ecfg = with_overrides(cfg, f"scene.mode={mode}")
-    fns = [_env_factory(ecfg, run, i) for i in range(n_envs)]
-    vec = SubprocVecEnv(fns, start_method="spawn") if n_envs > 1 else DummyVecEnv(fns)
+    fns = [_env_factory(ecfg, run, i, deferred=batched) for i in range(n_envs)]
+    if batched:
+        n = len(_class_names(ecfg))
+        vec: Any = BatchedVecEnv(fns, _Model.make(ecfg, n, ecfg.classifier.inference, run))
+    elif n_envs > 1:
+        vec = SubprocVecEnv(fns, start_method="spawn")
+    else:
+        vec = DummyVecEnv(fns)
     try:
         vec.reset()
         rng = np.random.default_rng(0)
-        actions = rng.uniform(-1, 1, (steps, n_envs, 7)).astype(np.float32)
+        if reachable is None:
+            actions = rng.uniform(-1, 1, (steps, n_envs, 7)).astype(np.float32)
+        else:
+            pick = rng.integers(0, len(reachable), (steps, n_envs))
+            actions = reachable[pick]
         for a in actions[:5]:
             vec.step(a)
         t = time.perf_counter()
@@ -164,15 +210,26 @@ def bench_env(cfg: ExperimentConfig, mode: str, n_envs: int, steps: int, run: Pa
         vec.close()
 
 
-def _env_factory(cfg: ExperimentConfig, run: Path | None, rank: int) -> Callable[[], Any]:
+def _class_names(cfg: ExperimentConfig) -> list[str]:
+    from nbv.objects import make_object_set
+
+    return list(make_object_set(cfg.scene.objects.set, count=cfg.scene.objects.count).names)
+
+
+def _env_factory(
+    cfg: ExperimentConfig, run: Path | None, rank: int, deferred: bool = False
+) -> Callable[[], Any]:
     def make() -> Any:
         import torch
 
-        from nbv.env import NextBestViewEnv
-        from nbv.objects import make_object_set
+        from nbv.env import DeferredClassifier, NextBestViewEnv
 
         torch.set_num_threads(1)
-        n = len(make_object_set(cfg.scene.objects.set, count=cfg.scene.objects.count).names)
+        if deferred:
+            env = NextBestViewEnv(cfg, classifier=DeferredClassifier(), threads=1)
+            env.begin_reset(seed=rank)
+            return env
+        n = len(_class_names(cfg))
         env = NextBestViewEnv(
             cfg, classifier=_Model.make(cfg, n, cfg.classifier.inference, run), threads=1
         )
@@ -183,12 +240,16 @@ def _env_factory(cfg: ExperimentConfig, run: Path | None, rank: int) -> Callable
 
 
 def bench_agreement(cfg: ExperimentConfig, run: Path) -> dict[str, Any]:
-    """Arg-max agreement of each inference fast path with float32 on the run's test set."""
+    """Arg-max agreement of each inference fast path with float32 on the run's test images
+    (both sets' test splits: the model meets both in the study)."""
     from nbv.classifier import Predictor, agreement
     from nbv.data.generate import load_image_set
 
-    data = load_image_set(run, "objects", cfg)
-    images = data.images.take(data.indices("test"))[:]
+    parts = []
+    for name in ("objects", "robot"):
+        data = load_image_set(run, name, cfg)
+        parts.append(np.asarray(data.images.take(data.indices("test"))[:]))
+    images = np.concatenate(parts)
     ckpt = run / "classifiers" / "objects" / "best.pt"
     ref = Predictor.from_checkpoint(ckpt, device="cpu", fast="reference", threads=1)
     out: dict[str, Any] = {"agreement_test_images": len(images)}
@@ -436,6 +497,14 @@ def run_bench(
     for mode in ("robot", "objects"):
         result[f"env_steps_per_s_{mode}_1env"] = bench_env(cfg, mode, 1, env_steps, run)
     result["env_steps_per_s_robot_2env"] = bench_env(cfg, "robot", 2, env_steps, run)
+    result["env_steps_per_s_robot_2env_batched"] = bench_env(
+        cfg, "robot", 2, env_steps, run, batched=True
+    )
+    reach = reachable_actions(cfg, 16 if quick else 64)
+    for n in (1, 2):
+        result[f"env_steps_per_s_robot_{n}env_reachable"] = bench_env(
+            cfg, "robot", n, env_steps, run, reach
+        )
     log("bench: SAC updates")
     result.update(bench_sac(cfg, 20 if quick else 300))
     log("bench: SAC training loop")
@@ -462,9 +531,12 @@ def run_bench(
 def targets(r: dict[str, Any], cfg: ExperimentConfig) -> dict[str, Any]:
     """The performance targets as ratios measured in this run, each with pass/fail."""
     size = cfg.scene.camera.size_px
-    render = "visible_fraction_ms_robot" if cfg.env.visible_fraction else "render_ms_robot"
+    # what the env renders per step: two renders with masks for the visible fraction, else one
+    # plain render (no segmentation buffer)
     render_key = (
-        f"{render}_{size}px" if cfg.env.visible_fraction else f"{render}_{size}px_with_mask"
+        f"visible_fraction_ms_robot_{size}px"
+        if cfg.env.visible_fraction
+        else f"render_ms_robot_{size}px"
     )
     parts = r["ik_ms_warm"] + r[render_key] + r[f"classifier_ms_b1_{cfg.classifier.inference}"]
     out = {
@@ -472,12 +544,23 @@ def targets(r: dict[str, Any], cfg: ExperimentConfig) -> dict[str, Any]:
             "value": r["env_step_ms_robot_reachable"] / parts,
             "target": "<= 1.25",
         },
+        # robot mode on uniformly random actions (an untrained agent: most poses are refused
+        # without a render) and on reachable ones (every step moves, renders and classifies)
         "env_speedup_over_reference": {
             "value": r["env_steps_per_s_robot_1env"] / r["reference_steps_per_s"],
             "target": ">= 20",
         },
+        "env_speedup_over_reference_reachable": {
+            "value": r["env_steps_per_s_robot_1env_reachable"] / r["reference_steps_per_s"],
+            "target": ">= 20",
+        },
         "two_envs_over_one": {
             "value": r["env_steps_per_s_robot_2env"] / r["env_steps_per_s_robot_1env"],
+            "target": ">= 1.6",
+        },
+        "two_envs_over_one_reachable": {
+            "value": r["env_steps_per_s_robot_2env_reachable"]
+            / r["env_steps_per_s_robot_1env_reachable"],
             "target": ">= 1.6",
         },
         "two_workers_over_one": {

@@ -5,10 +5,11 @@ from __future__ import annotations
 import gymnasium as gym
 
 from nbv.env.nbv_env import NextBestViewEnv, compute_reward
+from nbv.env.vec import BatchedVecEnv, DeferredClassifier
 
 ENV_ID = "nbv/NextBestView-v0"
 
 if ENV_ID not in gym.registry:
     gym.register(id=ENV_ID, entry_point="nbv.env.nbv_env:NextBestViewEnv")
 
-__all__ = ["ENV_ID", "NextBestViewEnv", "compute_reward"]
+__all__ = ["ENV_ID", "BatchedVecEnv", "DeferredClassifier", "NextBestViewEnv", "compute_reward"]

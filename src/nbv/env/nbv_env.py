@@ -14,7 +14,7 @@ from nbv.classifier.metrics import confidence_difference, fuse_probabilities
 from nbv.config import ExperimentConfig, load_config
 from nbv.errors import ConfigError, DataError
 from nbv.geometry import normalize_quat, quat_multiply, rotvec_to_quat
-from nbv.sim.scene import Scene, View
+from nbv.sim.scene import PoseResult, Scene, View
 
 
 class ProbabilityModel(Protocol):
@@ -102,7 +102,7 @@ class NextBestViewEnv(gym.Env):
         super().__init__()
         self.cfg = load_config(config, overrides) if isinstance(config, str) else config
         self.render_mode = render_mode
-        self.classifier = _load_classifier(self.cfg, classifier, run, threads)
+        self.classifier = load_classifier(self.cfg, classifier, run, threads)
         self.scene = Scene(self.cfg.scene)
         self.n_classes = self.scene.n_classes
         e = self.cfg.env
@@ -128,6 +128,8 @@ class NextBestViewEnv(gym.Env):
         self._view: View | None = None
         self._probs = np.full(self.n_classes, 1.0 / self.n_classes)
         self._fused = self._probs.copy()
+        self._pending = ""  # "reset" / "step" between begin_* and end_*
+        self._clipped = 0
 
     # ------------------------------------------------------------------ action -> pose
     def action_to_pose(self, action: np.ndarray) -> np.ndarray:
@@ -154,7 +156,10 @@ class NextBestViewEnv(gym.Env):
         return np.clip(a, -1.0, 1.0), clipped
 
     # ------------------------------------------------------------------ observe
-    def _look(self, pose: np.ndarray, warm_start: bool) -> None:
+    def _look(
+        self, pose: np.ndarray, warm_start: bool, start: PoseResult | None = None
+    ) -> np.ndarray | None:
+        """Move and render; the view to classify, or None when a refused pose left it unchanged."""
         if self._view is not None and self._steps > 0:
             # a pose the arm cannot reach is refused: the arm stays, the view is unchanged (no
             # render, no classification, nothing new to fuse), and the reward is the penalty
@@ -166,20 +171,29 @@ class NextBestViewEnv(gym.Env):
             )
             if not result.reachable:
                 self._view = self._view._replace(pose=result)
-                return
+                return None
             self._view = self.scene.observe(result, visibility=self.cfg.env.visible_fraction)
+        elif start is not None:  # the start pose search has already moved the arm there
+            self._view = self.scene.observe(start, visibility=self.cfg.env.visible_fraction)
         else:
             self._view = self.scene.view(
                 pose, visibility=self.cfg.env.visible_fraction, warm_start=warm_start
             )
-        self._probs = np.asarray(
-            self.classifier.predict_proba(self._view.image[None])[0], dtype=np.float64
-        )
+        return self._view.image
+
+    def _classified(self, probs: np.ndarray | None) -> None:
+        """Take the classifier's probabilities for the view :meth:`_look` returned (None: none)."""
+        if probs is None:
+            return
+        self._probs = np.asarray(probs, dtype=np.float64).reshape(self.n_classes)
         self._fused = (
             fuse_probabilities([self._fused, self._probs])
             if self._steps > 0
             else self._probs.copy()
         )
+
+    def _classify(self, image: np.ndarray | None) -> np.ndarray | None:
+        return None if image is None else self.classifier.predict_proba(image[None])[0]
 
     @property
     def true_class(self) -> int:
@@ -237,15 +251,19 @@ class NextBestViewEnv(gym.Env):
 
     def start_pose(self) -> np.ndarray:
         """A random start pose the arm reaches and where the object is fully in view."""
+        return self._start().commanded
+
+    def _start(self) -> PoseResult:
         arm = self.scene.arm
         for _ in range(200):
             pose = self.scene.sample_poses(self.np_random, 1)[0]
-            # cheap tests first (a projection, a distance): IK only for poses that can qualify
+            # cheap tests first (a projection, a distance): IK only for poses that can qualify;
+            # no random restarts, since drawing another pose is cheaper than restarting the IK
             if not self.scene.in_view(pose) or (arm is not None and arm.clearly_unreachable(pose)):
                 continue
-            result = self.scene.move_to(pose, warm_start=False)
+            result = self.scene.move_to(pose, warm_start=False, restarts=0)
             if result.reachable and self.scene.in_view():
-                return result.commanded
+                return result
         raise ConfigError(
             "env: no reachable in-view start pose in 200 tries; check scene.box_min_m/box_max_m and scene.arm"
         )
@@ -254,6 +272,20 @@ class NextBestViewEnv(gym.Env):
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
         """``options``: ``object`` (class index) and ``pose`` (7) fix the episode (evaluation)."""
+        image = self.begin_reset(seed=seed, options=options)
+        return self.end_reset(self._classify(image))
+
+    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        image = self.begin_step(action)
+        return self.end_step(self._classify(image))
+
+    # Two-phase reset and step, for a vector env that classifies the views of all its
+    # environments in one batched forward (nbv.env.BatchedVecEnv): ``begin_*`` moves and renders
+    # and returns the view to classify (None: nothing new), ``end_*`` takes its probabilities.
+    def begin_reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> np.ndarray:
+        """Start an episode up to the render; the start view (H, W, 3) to classify."""
         super().reset(seed=seed)
         if seed is not None:
             self._episode = -1
@@ -262,21 +294,45 @@ class NextBestViewEnv(gym.Env):
         self._object = int(options["object"]) if "object" in options else self._next_object()
         self.scene.set_object(self._object)
         self._steps = 0
-        pose = (
-            np.asarray(options["pose"], dtype=np.float64)
-            if "pose" in options
-            else self.start_pose()
-        )
-        self._look(pose, warm_start=False)
+        self._view = None
+        if "pose" in options:
+            image = self._look(np.asarray(options["pose"], dtype=np.float64), warm_start=False)
+        else:
+            start = self._start()
+            image = self._look(start.commanded, warm_start=False, start=start)
+        self._pending = "reset"
+        assert image is not None
+        return image
+
+    def end_reset(self, probs: np.ndarray | None) -> tuple[np.ndarray, dict[str, Any]]:
+        """Finish :meth:`begin_reset` with the start view's class probabilities."""
+        self._expect("reset")
+        if probs is None:
+            raise ValueError("end_reset needs the start view's probabilities")
+        self._classified(probs)
         return self._get_obs(), self._get_info()
 
-    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        if self._view is None:
+    def begin_step(self, action: Any) -> np.ndarray | None:
+        """Apply ``action`` up to the render; the new view to classify, or None when the pose
+        was refused and the view is unchanged."""
+        if self._view is None or self._pending == "reset":
             raise RuntimeError("call reset() before step()")
+        if self._pending:
+            raise RuntimeError(f"end_{self._pending}() must come before the next begin_step()")
         a, clipped = self._check_action(action)
         self._steps += 1
-        self._look(self.action_to_pose(a), warm_start=True)
+        self._clipped = clipped
+        image = self._look(self.action_to_pose(a), warm_start=True)
+        self._pending = "step"
+        return image
+
+    def end_step(
+        self, probs: np.ndarray | None
+    ) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        """Finish :meth:`begin_step` with the new view's probabilities (None when it returned None)."""
+        self._expect("step")
         assert self._view is not None
+        self._classified(probs)
         reward, terms = compute_reward(
             self.cdiff,
             self._steps == 1,
@@ -291,8 +347,13 @@ class NextBestViewEnv(gym.Env):
         truncated = self._steps >= e.steps_per_episode
         info = self._get_info()
         info["reward_terms"] = terms
-        info["action_clipped"] = clipped
+        info["action_clipped"] = self._clipped
         return self._get_obs(), reward, bool(terminated), bool(truncated), info
+
+    def _expect(self, phase: str) -> None:
+        if self._pending != phase:
+            raise RuntimeError(f"end_{phase}() must follow begin_{phase}()")
+        self._pending = ""
 
     def render(self) -> np.ndarray | None:  # type: ignore[override]
         return None if self._view is None else self._view.image.copy()
@@ -301,9 +362,11 @@ class NextBestViewEnv(gym.Env):
         self.scene.close()
 
 
-def _load_classifier(
+def load_classifier(
     cfg: ExperimentConfig, classifier: Any, run: str | Path | None, threads: int
 ) -> Any:
+    """``classifier`` if it is a model; else a Predictor for that checkpoint path, or for the
+    run's ``classifiers/<env.classifier>/best.pt`` when None (device and fast path from ``cfg``)."""
     if classifier is not None and not isinstance(classifier, (str, Path)):
         if not hasattr(classifier, "predict_proba"):
             raise TypeError("classifier must have predict_proba(images) -> probabilities")
