@@ -39,7 +39,7 @@ def test_bench_quick_mode_produces_every_figure(tmp_path: Path):
         assert key in result and math.isfinite(result[key]) and result[key] >= 0, key
     assert result["leaked_pybullet_clients"] == 0
     for name, t in result["targets"].items():
-        assert set(t) == {"value", "target", "pass"}, name
+        assert {"value", "target", "pass"} <= set(t), name
     json.dumps(result)  # JSON-serialisable as written by `nbv bench --json`
 
 
@@ -66,6 +66,31 @@ def test_targets_pass_and_fail_as_the_ratios_say():
     assert not t["env_speedup_over_reference_reachable"]["pass"]  # 16.7x
     assert t["two_envs_over_one_reachable"]["pass"]  # 1.7x
     assert t["two_workers_over_one"]["pass"]  # 1.9x
+
+
+def test_agreement_target_is_about_the_inference_mode_in_use():
+    r = {
+        "ik_ms_warm": 1.0,
+        "render_ms_robot_64px": 1.0,
+        "classifier_ms_b1_fp32": 1.0,
+        "classifier_ms_b1_bf16": 1.0,
+        "env_step_ms_robot_reachable": 3.0,
+        "env_steps_per_s_robot_1env": 1.0,
+        "env_steps_per_s_robot_1env_reachable": 1.0,
+        "env_steps_per_s_robot_2env": 1.0,
+        "env_steps_per_s_robot_2env_reachable": 1.0,
+        "reference_steps_per_s": 1.0,
+        "generation_images_per_s_1worker": 1.0,
+        "generation_images_per_s_2workers": 1.0,
+        "agreement_fp32_vs_reference": 1.0,
+        "agreement_bf16_vs_reference": 0.98,
+    }
+    t = targets(r, load_config("quick"))["agreement_of_the_inference_mode_used"]
+    assert t["mode"] == "fp32" and t["pass"]
+    t = targets(r, load_config("quick", ["classifier.inference=bf16"]))[
+        "agreement_of_the_inference_mode_used"
+    ]
+    assert t["mode"] == "bf16" and not t["pass"]
 
 
 def test_bench_cli_arguments_reach_the_harness(monkeypatch, tmp_path: Path):

@@ -174,11 +174,13 @@ def bench_env(
     run: Path | None,
     reachable: np.ndarray | None = None,
     batched: bool = False,
+    repeats: int = 3,
 ) -> float:
     """Environment steps per second with ``n_envs`` subprocess envs, on uniformly random actions
     (most of which a robot-mode env refuses cheaply as unreachable) or, if given, on
     ``reachable`` actions (picked at random). ``batched``: a :class:`~nbv.env.BatchedVecEnv`
-    (workers render, this process classifies all views in one forward)."""
+    (workers render, this process classifies all views in one forward). The median rate of
+    ``repeats`` consecutive stretches of ``steps / repeats`` steps."""
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
     from nbv.env import BatchedVecEnv
@@ -202,10 +204,13 @@ def bench_env(
             actions = reachable[pick]
         for a in actions[:5]:
             vec.step(a)
-        t = time.perf_counter()
-        for a in actions:
-            vec.step(a)
-        return steps * n_envs / (time.perf_counter() - t)
+        rates = []
+        for part in np.array_split(actions, repeats):  # the median of a few timed stretches
+            t = time.perf_counter()
+            for a in part:
+                vec.step(a)
+            rates.append(len(part) * n_envs / (time.perf_counter() - t))
+        return float(statistics.median(rates))
     finally:
         vec.close()
 
@@ -481,7 +486,7 @@ def run_bench(
     if quick:
         cfg = with_overrides(cfg, "scene.objects.count=3", "dataset.chunk_size=16")
     reps = 5 if quick else 50
-    env_steps = 10 if quick else 200
+    env_steps = 10 if quick else 600
     result: dict[str, Any] = {
         "config": config,
         "quick": quick,
@@ -568,14 +573,19 @@ def targets(r: dict[str, Any], cfg: ExperimentConfig) -> dict[str, Any]:
             "target": ">= 1.7",
         },
     }
-    for fast in ("fp32", "bf16"):
-        if f"agreement_{fast}_vs_reference" in r:
-            out[f"agreement_{fast}"] = {
-                "value": r[f"agreement_{fast}_vs_reference"],
-                "target": ">= 0.999",
-            }
+    # a fast path may be used only where it agrees with float32: the mode the env and the
+    # evaluation use (classifier.inference) must; the others are reported beside it
+    used = cfg.classifier.inference
+    if used == "auto":
+        used = r.get("classifier_auto_mode", "fp32")
+    if f"agreement_{used}_vs_reference" in r:
+        out["agreement_of_the_inference_mode_used"] = {
+            "value": r[f"agreement_{used}_vs_reference"],
+            "target": ">= 0.999",
+            "mode": used,
+        }
     for v in out.values():
-        op, bound = v["target"].split()
+        op, bound = str(v["target"]).split()
         v["pass"] = (
             bool(v["value"] <= float(bound)) if op == "<=" else bool(v["value"] >= float(bound))
         )
