@@ -548,29 +548,35 @@ def targets(r: dict[str, Any], cfg: ExperimentConfig) -> dict[str, Any]:
         "env_step_over_parts": {
             "value": r["env_step_ms_robot_reachable"] / parts,
             "target": "<= 1.25",
+            "about": "robot-mode step on reachable actions / (warm IK + render + forward)",
         },
         # robot mode on uniformly random actions (an untrained agent: most poses are refused
         # without a render) and on reachable ones (every step moves, renders and classifies)
         "env_speedup_over_reference": {
             "value": r["env_steps_per_s_robot_1env"] / r["reference_steps_per_s"],
             "target": ">= 20",
+            "about": "1 env, uniformly random actions (most refused without a render)",
         },
         "env_speedup_over_reference_reachable": {
             "value": r["env_steps_per_s_robot_1env_reachable"] / r["reference_steps_per_s"],
             "target": ">= 20",
+            "about": "1 env, reachable actions: every step moves, renders and classifies",
         },
         "two_envs_over_one": {
             "value": r["env_steps_per_s_robot_2env"] / r["env_steps_per_s_robot_1env"],
             "target": ">= 1.6",
+            "about": "2 subprocess envs, random actions: steps of ~0.3 and ~6 ms in lock-step",
         },
         "two_envs_over_one_reachable": {
             "value": r["env_steps_per_s_robot_2env_reachable"]
             / r["env_steps_per_s_robot_1env_reachable"],
             "target": ">= 1.6",
+            "about": "2 subprocess envs, reachable actions",
         },
         "two_workers_over_one": {
             "value": r["generation_images_per_s_2workers"] / r["generation_images_per_s_1worker"],
             "target": ">= 1.7",
+            "about": "image-set generation, images/s",
         },
     }
     # a fast path may be used only where it agrees with float32: the mode the env and the
@@ -582,6 +588,7 @@ def targets(r: dict[str, Any], cfg: ExperimentConfig) -> dict[str, Any]:
         out["agreement_of_the_inference_mode_used"] = {
             "value": r[f"agreement_{used}_vs_reference"],
             "target": ">= 0.999",
+            "about": "arg-max agreement with float32 on the run's test images",
             "mode": used,
         }
     for v in out.values():
