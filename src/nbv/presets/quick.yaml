@@ -14,7 +14,7 @@ classifier:
   epochs: 15
   batch_size: 64
   lr_step_epochs: 8
-  patience: 5
+  patience: 0  # no early stopping: the first epochs' validation accuracy is too noisy (docs/CLASSIFIER.md)
   finetune_epochs: 10
 agent:
   total_steps: 12000
