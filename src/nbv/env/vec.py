@@ -76,12 +76,18 @@ class BatchedVecEnv(SubprocVecEnv):
                 out[k] = probs[row]
         return out
 
-    def _reset_envs(self, indices: Sequence[int]) -> tuple[list[np.ndarray], list[dict[str, Any]]]:
+    def _reset_envs(
+        self, indices: Sequence[int], explicit: bool
+    ) -> tuple[list[np.ndarray], list[dict[str, Any]]]:
+        """Reset the envs ``indices``; with the seeds and options set for an ``explicit``
+        :meth:`reset`, or none (an auto-reset after an episode's end continues the env's RNG)."""
         args = []
         for i in indices:
-            kw: dict[str, Any] = {"seed": self._seeds[i]}
-            if self._options[i]:
-                kw["options"] = self._options[i]
+            kw: dict[str, Any] = {}
+            if explicit:
+                kw["seed"] = self._seeds[i]
+                if self._options[i]:
+                    kw["options"] = self._options[i]
             args.append(((), kw))
         images = self._call(indices, "begin_reset", args)
         probs = self._probabilities(images)
@@ -93,7 +99,7 @@ class BatchedVecEnv(SubprocVecEnv):
     # ------------------------------------------------------------------ VecEnv API
     def reset(self) -> VecEnvObs:
         indices = list(range(self.num_envs))
-        obs, infos = self._reset_envs(indices)
+        obs, infos = self._reset_envs(indices, explicit=True)
         self.reset_infos = infos
         self._reset_seeds()
         self._reset_options()
@@ -123,14 +129,7 @@ class BatchedVecEnv(SubprocVecEnv):
             # SB3's convention: the terminal observation goes into info, obs is the next start
             for i in finished:
                 infos[i]["terminal_observation"] = obs[i]
-            # seeds/options are only for an explicit reset(); auto-resets continue the RNG
-            saved = self._seeds, self._options
-            self._seeds = [None] * self.num_envs
-            self._options = [{} for _ in range(self.num_envs)]
-            try:
-                new_obs, new_infos = self._reset_envs(finished)
-            finally:
-                self._seeds, self._options = saved
+            new_obs, new_infos = self._reset_envs(finished, explicit=False)
             for i, o, inf in zip(finished, new_obs, new_infos, strict=True):
                 obs[i] = o
                 self.reset_infos[i] = inf
