@@ -164,6 +164,10 @@ def test_agent_trains_with_two_subprocess_envs(tiny_run: Path):
     )
     training = json.loads((tiny_run / "agents" / "agent3" / "training.json").read_text())
     assert training["n_envs"] == 2 and training["steps"] >= 60
+    import torch
+
+    # agent.vec_env: auto = batched classification where the classifier runs on CUDA
+    assert training["vec_env"] == ("batched" if torch.cuda.is_available() else "subprocess")
 
 
 def test_report_across_seeds_needs_the_same_study(tiny_run: Path, tmp_path: Path, capsys):

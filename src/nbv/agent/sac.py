@@ -310,6 +310,7 @@ def train_agent(
         "classifier": cfg.env.classifier,
         "steps_per_episode": cfg.env.steps_per_episode,
         "n_envs": a.n_envs,
+        "vec_env": vec_env_kind(cfg) if a.n_envs > 1 else "single",
     }
     atomic_write_json(out / "training.json", summary)
     validation_curves(run)
