@@ -271,6 +271,8 @@ def test_folded_predictor_equals_the_plain_model() -> None:
     np.testing.assert_allclose(got, expected, atol=1e-5)
     np.testing.assert_allclose(ref.predict_proba(images), expected, atol=1e-6)
     np.testing.assert_allclose(fast.predict_proba(images[0]), expected[:1], atol=1e-5)
+    # fp32 really runs the frozen TorchScript graph (a silent fallback to eager would not fail above)
+    assert [type(g).__name__ for g in fast._graphs.values()] == ["RecursiveScriptModule"]
     assert agreement(fast, ref, images) == 1.0
     # the caller's model is untouched
     assert any(isinstance(m, torch.nn.BatchNorm2d) for m in model.modules())

@@ -240,4 +240,27 @@ def test_deferred_classifier_refuses_a_plain_step():
     env = NextBestViewEnv(load_config("tiny"), classifier=DeferredClassifier())
     with pytest.raises(RuntimeError, match="BatchedVecEnv"):
         env.reset(seed=0)
+    image = env.begin_reset(seed=0)
+    env.end_reset(np.full(env.n_classes, 1.0 / env.n_classes))
+    assert image.shape == (32, 32, 3)
+    with pytest.raises(RuntimeError, match="BatchedVecEnv"):
+        env.step(np.zeros(7))
+    env.close()
+
+
+def test_end_step_checks_its_probabilities_against_begin_step(fake_classifier):
+    env = make(fake_classifier)
+    env.reset(seed=0)
+    rng = np.random.default_rng(1)
+    seen = set()
+    for _ in range(30):
+        image = env.begin_step(rng.uniform(-1, 1, 7))
+        seen.add(image is None)
+        wrong = np.full(env.n_classes, 1.0 / env.n_classes) if image is None else None
+        with pytest.raises(ValueError, match="end_step"):
+            env.end_step(wrong)
+        right = None if image is None else fake_classifier.predict_proba(image[None])[0]
+        if env.end_step(right)[3]:
+            env.reset()
+    assert seen == {True, False}
     env.close()

@@ -198,7 +198,10 @@ def test_batched_vec_env_matches_subprocess_envs_and_trains(tiny_run: Path):
     from nbv.agent.sac import make_env_fn, make_vec_env
     from nbv.config import load_config, with_overrides
 
-    cfg = with_overrides(load_config(str(tiny_run / "config.yaml")), "agent.n_envs=2")
+    # on the CPU: a batched forward on a GPU may differ from batch-1 forwards in the last bits
+    cfg = with_overrides(
+        load_config(str(tiny_run / "config.yaml")), "agent.n_envs=2", "classifier.device=cpu"
+    )
     plain = SubprocVecEnv([make_env_fn(cfg, tiny_run, 7 + 1000 * i) for i in range(2)], "spawn")
     batched = make_vec_env(with_overrides(cfg, "agent.vec_env=batched"), tiny_run, 7)
     try:
@@ -207,7 +210,7 @@ def test_batched_vec_env_matches_subprocess_envs_and_trains(tiny_run: Path):
         batched.seed(11)
         assert np.allclose(plain.reset(), batched.reset(), atol=1e-6)
         rng = np.random.default_rng(0)
-        dones = 0
+        dones = refused = 0
         for _ in range(12):  # tiny: 5 steps per episode, so this crosses two auto-resets
             actions = rng.uniform(-1, 1, (2, 7)).astype(np.float32)
             oa, ra, da, ia = plain.step(actions)
@@ -215,13 +218,20 @@ def test_batched_vec_env_matches_subprocess_envs_and_trains(tiny_run: Path):
             assert np.allclose(oa, ob, atol=1e-6) and np.allclose(ra, rb, atol=1e-5)
             assert np.array_equal(da, db)
             for x, y in zip(ia, ib, strict=True):
-                assert x["true_class"] == y["true_class"]
+                assert x["true_class"] == y["true_class"] and x["reachable"] == y["reachable"]
+                assert x["TimeLimit.truncated"] == y["TimeLimit.truncated"]
+                assert ("terminal_observation" in x) == ("terminal_observation" in y)
+                refused += not y["reachable"]
                 if "terminal_observation" in x:
                     assert np.allclose(
                         x["terminal_observation"], y["terminal_observation"], atol=1e-6
                     )
             dones += int(da.sum())
         assert dones == 4
+        assert refused > 0  # some steps sent no view to the batched forward
+        assert [i["true_class"] for i in plain.reset_infos] == [
+            i["true_class"] for i in batched.venv.reset_infos
+        ]
         model = SAC("MlpPolicy", batched, learning_starts=10, batch_size=8, device="cpu", seed=0)
         model.learn(30)
         assert model.num_timesteps >= 30 and len(model.ep_info_buffer) > 0

@@ -73,7 +73,8 @@ class ArmConfig:
     ik_residual_m: float = _f(1e-5, "PyBullet IK residual threshold", lo=0.0)
     ik_restarts: int = _f(
         3,
-        "random restarts after the current and home configurations miss (image sets, start poses)",
+        "random restarts after the current and home configurations miss (image sets, scene "
+        "commands; env steps use env.step_ik_restarts, start poses none: another pose is drawn)",
         lo=0,
     )
     position_tolerance_m: float = _f(1e-3, "a pose counts as reached within this", lo=0.0)
@@ -171,9 +172,10 @@ class ClassifierConfig:
     bf16: bool = _f(True, "bf16 autocast where the device supports it (training and inference)")
     inference: Literal["reference", "fp32", "bf16", "auto"] = _f(
         "fp32",
-        "inference path of the env and evaluation: fp32 = BN folded + channels_last (arg-max "
-        "identical to float32 on the test set); bf16 is ~1.8x faster here but agreed with float32 "
-        "on only 97.8 % of the quick test set, below the 99.9 % required (docs/PERFORMANCE.md)",
+        "inference path of the env and evaluation: fp32 = BN folded + channels_last as a frozen "
+        "TorchScript graph (arg-max identical to float32 on the test sets); bf16 is ~1.5x faster "
+        "here but agreed with float32 on only 98.5-98.8 % of the quick test images, below the "
+        "99.9 % required (docs/PERFORMANCE.md)",
     )
     device: str = _f("auto", "auto | cpu | cuda | cuda:N")
     threads: int = _f(
@@ -223,13 +225,12 @@ class EnvConfig:
     visible_fraction: bool = _f(
         False,
         "report info['visible_fraction'] each step (a second render and two segmentation masks, "
-        "~0.8 ms at 64 px); off: NaN",
+        "~0.8 ms at 64 px); off: the key is not in info",
     )
     step_ik_restarts: int = _f(
         0,
-        "random IK restarts for a step's pose before it is refused as unreachable (start poses "
-        "use scene.arm.ik_restarts); each costs 2-5 ms on a pose the arm cannot reach and they "
-        "rescue ~0.5 % of reachable poses",
+        "random IK restarts for a step's pose before it is refused as unreachable; each costs "
+        "2-5 ms on a pose the arm cannot reach and they rescue ~0.5 % of reachable poses",
         lo=0,
     )
 

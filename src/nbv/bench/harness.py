@@ -279,7 +279,9 @@ def bench_env_step_breakdown(
         scene = env.scene
         poses = [p for p in scene.sample_poses(rng, 400) if not scene.arm.clearly_unreachable(p)]
         reachable = [
-            pose_to_action(env, p) for p in poses if scene.move_to(p, warm_start=False).reachable
+            pose_to_action(env, p)
+            for p in poses
+            if scene.move_to(p, warm_start=False, restarts=0).reachable
         ]
         env.reset(seed=0)
         it = iter(range(10**9))

@@ -129,6 +129,7 @@ class NextBestViewEnv(gym.Env):
         self._probs = np.full(self.n_classes, 1.0 / self.n_classes)
         self._fused = self._probs.copy()
         self._pending = ""  # "reset" / "step" between begin_* and end_*
+        self._needs_probs = False  # begin_step returned a view to classify
         self._clipped = 0
 
     # ------------------------------------------------------------------ action -> pose
@@ -324,12 +325,19 @@ class NextBestViewEnv(gym.Env):
         self._clipped = clipped
         image = self._look(self.action_to_pose(a), warm_start=True)
         self._pending = "step"
+        self._needs_probs = image is not None
         return image
 
     def end_step(
         self, probs: np.ndarray | None
     ) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         """Finish :meth:`begin_step` with the new view's probabilities (None when it returned None)."""
+        if self._pending == "step" and (probs is not None) != self._needs_probs:
+            raise ValueError(
+                "end_step needs the new view's probabilities"
+                if self._needs_probs
+                else "end_step got probabilities, but begin_step returned no new view (None)"
+            )
         self._expect("step")
         assert self._view is not None
         self._classified(probs)

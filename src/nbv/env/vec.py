@@ -7,7 +7,8 @@ through their two-phase API (:meth:`NextBestViewEnv.begin_step` / ``end_step``):
 the arm and render in parallel, this process runs **one** batched forward for the views that
 changed, and the workers finish the step (reward, observation) with those probabilities.
 
-Same results as SubprocVecEnv for the same seeds and actions (a test checks it). Measured on a
+Same results as SubprocVecEnv for the same seeds and actions, up to the float rounding of a
+batched forward (a test checks it on the CPU). Measured on a
 2-core CPU it is not faster there (docs/PERFORMANCE.md): the forward then runs in series with the
 renders instead of beside them. It is meant for a GPU, where a batch of n costs about what one
 image costs; ``agent.vec_env: auto`` picks it when the classifier runs on CUDA.
@@ -114,9 +115,10 @@ class BatchedVecEnv(SubprocVecEnv):
     def step_wait(self) -> VecEnvStepReturn:
         indices = list(range(self.num_envs))
         images = [self.remotes[i].recv() for i in indices]
+        # every worker has answered: if the forward below fails, close() must not wait for them
+        self.waiting = False
         probs = self._probabilities(images)
         results = self._call(indices, "end_step", [((p,), {}) for p in probs])
-        self.waiting = False
         obs = [r[0] for r in results]
         rewards = np.array([r[1] for r in results])
         dones = np.array([r[2] or r[3] for r in results], dtype=bool)

@@ -22,8 +22,10 @@ from nbv.errors import ConfigError
 from nbv.geometry import normalize_quat, quat_angle_deg, quat_to_matrix
 from nbv.sim.world import World, c_stdout_to_stderr
 
-# a start whose error shrinks by less than 10 % in one solve is dropped (measured on 700 poses:
-# 0.98 -> 0.9 refuses 1 more of 584 reachable poses and makes a refusal 35 % cheaper)
+# a start whose error shrinks by less than 10 % in one solve is dropped (measured on 700 poses
+# solved from the current and home joints only: 0.98 -> 0.9 refuses 1 more of 584 reachable
+# poses and makes a refusal 35 % cheaper; with the random restarts too, tools/measure_scene.py
+# finds the same reachable poses)
 _STAGNATION = 0.9
 
 KINOVA_DATA = Path(__file__).with_name("j2s7s300.json")
@@ -182,9 +184,10 @@ class Arm:
     def clearly_unreachable(self, target: np.ndarray, margin_m: float = 0.03) -> bool:
         """Whether the wrist centre the pose needs lies beyond the stretched arm (Kinova only).
 
-        Used only to skip the random IK restarts: the pose is still solved from the current and
-        the home configuration and reported with its real error (docs/SCENE.md: this test
-        predicts the IK outcome for 99 % of poses).
+        Here it skips the random IK restarts (the pose is still solved from the current and the
+        home configuration and reported with its real error); the env refuses such a step
+        without solving and draws start poses that pass it (docs/SCENE.md: this test predicts
+        the IK outcome for 99 % of poses).
         """
         if self._reach is None:
             return False
