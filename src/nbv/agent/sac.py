@@ -40,7 +40,7 @@ def learning_starts(cfg: ExperimentConfig, n_classes: int) -> int:
 
 
 def make_env_fn(
-    cfg: ExperimentConfig, run: Path, seed: int, threads: int = 1, deferred: bool = False
+    cfg: ExperimentConfig, run: Path | None, seed: int, threads: int = 1, deferred: bool = False
 ) -> Callable[[], gym.Env]:
     """A picklable factory for one environment (for SubprocVecEnv workers too): monitored, or
     with its classification deferred to a :class:`~nbv.env.BatchedVecEnv` if ``deferred``."""

@@ -224,16 +224,17 @@ def _class_names(cfg: ExperimentConfig) -> list[str]:
 def _env_factory(
     cfg: ExperimentConfig, run: Path | None, rank: int, deferred: bool = False
 ) -> Callable[[], Any]:
+    if deferred:  # the agents' factory: its deferred env needs no classifier of its own
+        from nbv.agent.sac import make_env_fn
+
+        return make_env_fn(cfg, run, rank, threads=1, deferred=True)
+
     def make() -> Any:
         import torch
 
-        from nbv.env import DeferredClassifier, NextBestViewEnv
+        from nbv.env import NextBestViewEnv
 
         torch.set_num_threads(1)
-        if deferred:
-            env = NextBestViewEnv(cfg, classifier=DeferredClassifier(), threads=1)
-            env.begin_reset(seed=rank)
-            return env
         n = len(_class_names(cfg))
         env = NextBestViewEnv(
             cfg, classifier=_Model.make(cfg, n, cfg.classifier.inference, run), threads=1
@@ -266,23 +267,14 @@ def bench_agreement(cfg: ExperimentConfig, run: Path) -> dict[str, Any]:
 
 
 def bench_env_step_breakdown(
-    cfg: ExperimentConfig, steps: int, run: Path | None
+    cfg: ExperimentConfig, steps: int, run: Path | None, reachable: np.ndarray
 ) -> dict[str, float]:
-    """One env in this process, robot mode, on actions the arm can reach (each step then moves,
+    """One env in this process, robot mode, on ``reachable`` actions (each step then moves,
     renders and classifies): median step time, to set beside the sum of its parts. Also the mean
     step time on uniformly random actions, of which most are refused as unreachable."""
-    from nbv.policies import pose_to_action
-
     env = _env_factory(with_overrides(cfg, "scene.mode=robot"), run, 0)()
     try:
         rng = np.random.default_rng(0)
-        scene = env.scene
-        poses = [p for p in scene.sample_poses(rng, 400) if not scene.arm.clearly_unreachable(p)]
-        reachable = [
-            pose_to_action(env, p)
-            for p in poses
-            if scene.move_to(p, warm_start=False, restarts=0).reachable
-        ]
         env.reset(seed=0)
         it = iter(range(10**9))
         ms = _median_ms(lambda: env.step(reachable[next(it) % len(reachable)]), steps)
@@ -500,14 +492,14 @@ def run_bench(
     log("bench: reference step (720 px render, 224 px fp32 CNN, one IK call)")
     result.update(bench_reference_step(cfg, reps))
     log("bench: environment")
-    result.update(bench_env_step_breakdown(cfg, env_steps, run))
+    reach = reachable_actions(cfg, 16 if quick else 64)
+    result.update(bench_env_step_breakdown(cfg, env_steps, run, reach))
     for mode in ("robot", "objects"):
         result[f"env_steps_per_s_{mode}_1env"] = bench_env(cfg, mode, 1, env_steps, run)
     result["env_steps_per_s_robot_2env"] = bench_env(cfg, "robot", 2, env_steps, run)
     result["env_steps_per_s_robot_2env_batched"] = bench_env(
         cfg, "robot", 2, env_steps, run, batched=True
     )
-    reach = reachable_actions(cfg, 16 if quick else 64)
     for n in (1, 2):
         result[f"env_steps_per_s_robot_{n}env_reachable"] = bench_env(
             cfg, "robot", n, env_steps, run, reach

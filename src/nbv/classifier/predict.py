@@ -223,9 +223,8 @@ class Predictor:
             p.requires_grad_(False)
         self.model = net
         self.use_bf16 = fast == "bf16"
-        # frozen graphs per input shape (C, H, W), made on first use; fp32 only
+        # fp32 only: frozen graphs per input shape (C, H, W), made on first use
         self._graphs: dict[tuple[int, ...], Any] = {}
-        self._freeze = fast == "fp32"
         self.n_classes = int(getattr(model, "n_classes", 0)) or None
         self.class_names: list[str] | None = list(class_names) if class_names is not None else None
 
@@ -262,7 +261,7 @@ class Predictor:
         return np.concatenate(out, axis=0).astype(np.float32, copy=False)
 
     def _forward(self, x: torch.Tensor) -> torch.Tensor:
-        if not self._freeze:
+        if self.mode != "fp32":
             return self.model(x)
         key = tuple(x.shape[1:])
         graph = self._graphs.get(key)
