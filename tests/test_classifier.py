@@ -286,7 +286,16 @@ def test_bf16_path_runs_and_agreement_is_a_fraction() -> None:
     probs = bf16.predict_proba(images)
     assert probs.shape == (8, 3) and probs.dtype == np.float32
     np.testing.assert_allclose(probs.sum(axis=1), 1.0, atol=1e-5)
-    assert 0.0 <= agreement(bf16, ref, images, batch_size=3) <= 1.0
+    # agreement is the fraction of images with the same arg-max, read 3 images at a time
+    same = np.mean(bf16.predict_labels(images) == ref.predict_labels(images))
+    assert agreement(bf16, ref, images, batch_size=3) == pytest.approx(same)
+    assert agreement(ref, ref, images, batch_size=3) == 1.0
+
+    class Shifted:  # predicts the next class: agrees nowhere
+        def predict_labels(self, x: np.ndarray) -> np.ndarray:
+            return (ref.predict_labels(x) + 1) % 3
+
+    assert agreement(Shifted(), ref, images, batch_size=5) == 0.0  # type: ignore[arg-type]
     assert Predictor(model, device="cpu", fast="auto").mode in ("fp32", "bf16")
     with pytest.raises(ValueError, match="fast"):
         Predictor(model, fast="int8")

@@ -70,15 +70,21 @@ def test_info_and_episode_structure(fake_classifier):
         assert key in info
     assert "visible_fraction" not in info  # off by default: it costs a second render
     assert info["step"] == 0
-    rewards, truncs = [], []
+    rewards, truncs, infos = [], [], []
     for _ in range(3):
         _, r, term, trunc, info = env.step(env.action_space.sample())
         rewards.append(r)
         truncs.append(trunc)
+        infos.append(info)
         assert not term
         assert set(info["reward_terms"]) == {"cdiff", "out_of_view", "unreachable"}
     assert truncs == [False, False, True]
-    assert rewards[0] in (0.0, -10.0)  # released code: 0 on the first step (unless out of view)
+    # released code: 0 on the first step, unless the object is out of view (-10); later steps
+    # 10 * C_diff of the new view
+    assert rewards[0] == (0.0 if infos[0]["in_view"] else -10.0)
+    assert infos[0]["reward_terms"]["cdiff"] == 0.0
+    for r, info in zip(rewards[1:], infos[1:], strict=True):
+        assert r == pytest.approx(10.0 * info["cdiff"] if info["in_view"] else -10.0)
     # objects are cycled ascending
     seen = [env.reset()[1]["true_class"] for _ in range(4)]
     assert seen == [1, 2, 0, 1]
@@ -242,7 +248,7 @@ def test_deferred_classifier_refuses_a_plain_step():
         env.reset(seed=0)
     image = env.begin_reset(seed=0)
     env.end_reset(np.full(env.n_classes, 1.0 / env.n_classes))
-    assert image.shape == (32, 32, 3)
+    assert image.shape == (48, 48, 3)
     with pytest.raises(RuntimeError, match="BatchedVecEnv"):
         env.step(np.zeros(7))
     env.close()

@@ -30,7 +30,7 @@ def test_image_sets_are_deterministic_and_shared(tiny_run: Path, tmp_path: Path)
     vf = robot.meta["visible_fraction"]
     assert np.all((vf >= 0) & (vf <= 1))
     counts = [len(objects.indices(s)) for s in ("train", "val", "test")]
-    assert counts == [3 * 16, 3 * 2, 3 * 2]
+    assert counts == [3 * 32, 3 * 4, 3 * 4]
     # same seed -> byte-identical chunks; another seed -> other poses
     run2, cfg2 = open_run(tmp_path / "again", "tiny")
     generate_dataset(cfg2, run2)
@@ -60,7 +60,7 @@ def test_export_png_tree(tiny_run: Path, tmp_path: Path, capsys):
         == 0
     )
     files = sorted((tmp_path / "png" / "robot").glob("*/*/*.png"))
-    assert len(files) == 60
+    assert len(files) == 120
     assert {f.parent.parent.name for f in files} == {"train", "val", "test"}
     assert {f.parent.name for f in files} == {"Object_01", "Object_02", "Object_03"}
 
@@ -75,6 +75,9 @@ def test_agent_evaluation_and_report(tiny_run: Path, capsys):
     assert [int(r["step"]) for r in rows] == [30, 60]
     assert (tiny_run / "agents" / "agent4" / "checkpoint" / "replay_buffer.pkl").exists()
     assert (tiny_run / "agents" / "validation.png").exists()
+    # validation starts: one list per scene mode, shared by every agent of that mode
+    assert (tiny_run / "agents" / "val_starts_objects.npz").exists()
+    assert not list((tiny_run / "agents" / "agent4").glob("*starts*"))
 
     assert main(["evaluate", "--agent", "agent4", "--run", run]) == 0
     out = capsys.readouterr().out
@@ -97,10 +100,20 @@ def test_agent_evaluation_and_report(tiny_run: Path, capsys):
             "x",
             "qw",
             "p0",
+            "new_view",
+            "renders",
+            "classifier_calls",
         ):
             assert col in table[0]
+        assert all(r["new_view"] == "True" for r in table if r["step"] == "0")
         metrics = json.loads((steps.parent / "metrics.json").read_text())
-        assert len(metrics["accuracy_vs_views"]["fused"]) == 4
+        assert len(metrics["accuracy_vs_actions"]["fused"]) == 4
+        assert metrics["inputs"]["classifier_sha256"]
+        assert set(metrics["knows"]) == {
+            "label_in_observation",
+            "label_in_choice",
+            "simulator_look_ahead",
+        }
     # every policy saw the same start poses
     starts = {}
     for policy in ("agent", "random", "oracle"):
@@ -114,13 +127,84 @@ def test_agent_evaluation_and_report(tiny_run: Path, capsys):
     (tiny_run / "eval" / "agent4" / "random" / "metrics.json").unlink()
     assert main(["evaluate", "--agent", "agent4", "--run", run]) == 0
     assert (tiny_run / "eval" / "agent4" / "summary.json").read_text() == first
+    # an agent retrained since its evaluation is evaluated again; the baselines are reused
+    _retrain_in_place(tiny_run / "agents" / "agent4" / "best_model.zip")
+    random_metrics = (tiny_run / "eval" / "agent4" / "random" / "metrics.json").stat().st_mtime_ns
+    capsys.readouterr()
+    assert main(["evaluate", "--agent", "agent4", "--run", run]) == 0
+    assert "evaluating again" in capsys.readouterr().out
+    from nbv.io import file_sha256
+
+    agent_metrics = json.loads(
+        (tiny_run / "eval" / "agent4" / "agent" / "metrics.json").read_text()
+    )
+    assert agent_metrics["inputs"]["agent_sha256"] == file_sha256(
+        tiny_run / "agents" / "agent4" / "best_model.zip"
+    )
+    assert (
+        tiny_run / "eval" / "agent4" / "random" / "metrics.json"
+    ).stat().st_mtime_ns == random_metrics
+
+    # the label-free variant: the same validation and evaluation starts as agent4
+    assert (
+        main(["agent", "train", "--agent", "agent4", "--observation", "deployable", "--run", run])
+        == 0
+    )
+    assert main(["evaluate", "--agent", "agent4-deployable", "--run", run]) == 0
+    assert sorted(p.name for p in (tiny_run / "agents").glob("*starts*")) == [
+        "val_starts_objects.npz"
+    ]
+    with (tiny_run / "eval" / "agent4-deployable" / "agent" / "steps.csv").open() as fh:
+        deployable_starts = [
+            (r["object"], r["x"], r["qw"]) for r in csv.DictReader(fh) if r["step"] == "0"
+        ]
+    assert deployable_starts == starts["agent"]
+    summary = json.loads((tiny_run / "eval" / "agent4-deployable" / "summary.json").read_text())
+    assert summary["policies"]["agent"]["deployable"]
+    assert not summary["policies"]["greedy"]["deployable"]
 
     assert main(["report", "--run", run]) == 0
     md = (tiny_run / "report.md").read_text()
-    for needle in ("68.39", "96.33", "0.53", "oracle", "Wall time"):
+    for needle in ("Headline", "agent4-deployable (learned)", "Wall time", "deployable"):
         assert needle in md
+    assert "uses label in its choice, simulator look-ahead" in md  # the oracle's row
+    assert "uses label in its observation" in md  # agent4 (paper observation)
+    # the numbers in the tables are the ones evaluated
+    h = summary["policies"]["agent"]
+    assert f"| objects | agent4-deployable (learned) | {100 * h['accuracy_fused']:.1f}" in md
+    assert "paper, agent 5" not in md  # the paper's row belongs beside agent 5 only
     page = (tiny_run / "report.html").read_text()
     assert "data:image/png;base64," in page and "<table>" in page
+
+
+def _retrain_in_place(path: Path) -> None:
+    """Stand-in for retraining: the same agent with its actor's output shifted."""
+    from stable_baselines3 import SAC
+
+    model = SAC.load(path, device="cpu")
+    with __import__("torch").no_grad():
+        model.policy.actor.mu.bias.add_(0.5)
+    model.save(path)
+
+
+def test_report_puts_the_papers_row_beside_agent5_only(tiny_run: Path, tmp_path: Path):
+    import shutil
+
+    from nbv.evaluate.report import build_markdown
+
+    src = tiny_run / "eval" / "agent4"
+    if not (src / "summary.json").exists():
+        pytest.skip("needs the evaluation of test_agent_evaluation_and_report")
+    run = tmp_path / "r"
+    for name, mode in (("agent4", "objects"), ("agent5", "robot")):
+        shutil.copytree(src, run / "eval" / name)
+        summary = json.loads((src / "summary.json").read_text())
+        summary.update(agent=name, mode=mode)
+        (run / "eval" / name / "summary.json").write_text(json.dumps(summary))
+    md = build_markdown(run)
+    agent4, agent5 = md.split("### agent5")
+    assert "paper, agent 5" not in agent4
+    assert agent5.count("paper, agent 5, true-class confidence | 0.53 | 0.64 (+0.11)") == 1
 
 
 def test_missing_prerequisites_are_clear(tmp_path: Path, capsys):
@@ -132,6 +216,20 @@ def test_missing_prerequisites_are_clear(tmp_path: Path, capsys):
     assert "nbv dataset generate" in err and "Traceback" not in err
     assert main(["agent", "train", "--agent", "agent9", "--run", run]) == 2
     assert "agent1, agent2" in capsys.readouterr().err
+    # a command that fails before any work leaves nothing behind, so the folder stays usable
+    assert not (tmp_path / "empty").exists()
+    fresh = tmp_path / "fresh"
+    assert (
+        main(["agent", "train", "--config", "tiny", "--agent", "agent5", "--run", str(fresh)]) == 2
+    )
+    assert "classifier" in capsys.readouterr().err
+    assert not fresh.exists()
+    fresh.mkdir()  # an existing empty folder stays, without a config
+    assert main(["evaluate", "--config", "tiny", "--agent", "agent4", "--run", str(fresh)]) == 2
+    assert fresh.is_dir() and not list(fresh.iterdir())
+    from nbv.run import open_run
+
+    open_run(fresh, "quick")  # another config is accepted
 
 
 @pytest.mark.slow

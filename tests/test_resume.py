@@ -24,6 +24,14 @@ CONFIG = [
     "classifier.epochs=6",
     "--set",
     "agent.total_steps=120",
+    # the tiny preset before it grew (48 px, width 0.5): these tests kill and resume, they need
+    # no classifier that learns
+    "--set",
+    "scene.camera.size_px=32",
+    "--set",
+    "classifier.width=0.25",
+    "--set",
+    "classifier.batch_size=16",
 ]
 
 

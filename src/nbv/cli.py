@@ -129,10 +129,15 @@ def cmd_scene_grid(args: argparse.Namespace) -> None:
 
 
 # ----------------------------------------------------------------------------- pipeline stages
-def _run(args: argparse.Namespace):  # type: ignore[no-untyped-def]
+def _run(args: argparse.Namespace, config: str | None = None):  # type: ignore[no-untyped-def]
+    """Open the run folder; a new one is remembered so that :func:`main` can undo it when the
+    command fails before writing anything else."""
     from nbv.run import open_run
 
-    return open_run(args.run, args.config, args.overrides)
+    run = Path(args.run)
+    if not (run / "config.yaml").exists():
+        args.new_run = (run, run.exists())
+    return open_run(run, config if config is not None else args.config, args.overrides)
 
 
 def cmd_dataset_generate(args: argparse.Namespace) -> None:
@@ -196,12 +201,15 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
     run, cfg = _run(args)
     s = evaluate_agent(cfg, run, args.agent)
     print(
-        f"{'policy':<12} {'C_diff':>7} {'acc start':>9} {'acc fused':>9} {'acc conf.':>9} {'acc best(oracle)':>16}"
+        f"{'policy':<12} {'deployable':>10} {'new views':>9} {'best C_diff':>11} {'acc start':>9} "
+        f"{'acc fused':>9} {'acc conf.':>9} {'acc best(oracle)':>16}"
     )
     for p, h in s["policies"].items():
         print(
-            f"{p:<12} {h['c_diff']['best']:>+7.3f} {100 * h['accuracy_start_view']:>8.1f}% {100 * h['accuracy_fused']:>8.1f}% "
-            f"{100 * h['accuracy_most_confident']:>8.1f}% {100 * h['accuracy_best_pose_oracle']:>15.1f}%"
+            f"{p:<12} {'yes' if h['deployable'] else 'no':>10} {h['new_views_per_episode']:>9.1f} "
+            f"{h['c_diff']['best']:>+11.3f} {100 * h['accuracy_start_view']:>8.1f}% "
+            f"{100 * h['accuracy_fused']:>8.1f}% {100 * h['accuracy_most_confident']:>8.1f}% "
+            f"{100 * h['accuracy_best_pose_oracle']:>15.1f}%"
         )
     print(f"per-step tables, metrics and figures in {run / 'eval' / s['agent']}")
 
@@ -215,13 +223,12 @@ def cmd_report(args: argparse.Namespace) -> None:
 
 
 def cmd_reproduce(args: argparse.Namespace) -> None:
-    from nbv.run import open_run
     from nbv.study import reproduce
 
-    run_dir = Path(args.run or f"runs/{Path(args.preset).stem}")
-    run, cfg = open_run(
-        run_dir, None if (run_dir / "config.yaml").exists() else args.preset, args.overrides
-    )
+    args.run = args.run or f"runs/{Path(args.preset).stem}"
+    stored = (Path(args.run) / "config.yaml").exists()
+    args.config = None
+    run, cfg = _run(args, None if stored else args.preset)
     md, page = reproduce(cfg, run)
     print(f"study finished: {md} and {page}")
 
@@ -411,6 +418,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return int(args.handler(args) or 0)
     except NbvError as exc:
+        new_run = getattr(args, "new_run", None)
+        if new_run is not None:  # failed before any work: leave no config.yaml behind
+            from nbv.run import discard_if_untouched
+
+            discard_if_untouched(*new_run)
         print(f"nbv: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -283,7 +283,11 @@ class EvalConfig:
 class ReproduceConfig:
     """What `nbv reproduce` runs."""
 
-    agents: tuple[str, ...] = _f(("agent4", "agent5"), "paper agent presets to train and evaluate")
+    agents: tuple[str, ...] = _f(
+        ("agent4", "agent5", "agent4-deployable", "agent5-deployable"),
+        "agents to train and evaluate, in this order: a paper agent preset (agent1..agent5), "
+        "optionally with -<observation> (agent4-deployable: the label-free variant)",
+    )
 
 
 @dataclass(frozen=True)
@@ -556,10 +560,32 @@ def validate(cfg: ExperimentConfig) -> None:
         raise ConfigError(
             f"classifier.device: invalid value {dev!r} (allowed: auto | cpu | cuda | cuda:N)"
         )
+    _check_reproduce_agents(cfg.reproduce.agents)
     if cfg.agent.device not in ("auto", "cpu", "cuda"):
         raise ConfigError(
             f"agent.device: invalid value {cfg.agent.device!r} (allowed: auto | cpu | cuda)"
         )
+
+
+AGENT_PRESETS = ("agent1", "agent2", "agent3", "agent4", "agent5")
+OBSERVATIONS = ("paper", "paper_code", "deployable")
+
+
+def _check_reproduce_agents(agents: tuple[str, ...]) -> None:
+    """Agent names (``agent4``, ``agent5-deployable``) and their order: an agent that starts from
+    another (agent5 from agent4) must come after it."""
+    allowed = "agent1..agent5, optionally -paper, -paper_code or -deployable"
+    for i, name in enumerate(agents):
+        base, _, obs = name.partition("-")
+        if base not in AGENT_PRESETS or (obs and obs not in OBSERVATIONS):
+            raise ConfigError(f"reproduce.agents: invalid value {name!r} (allowed: {allowed})")
+        init = load_raw(base).get("agent", {}).get("init_from", "")
+        if init:
+            init_name = f"{init}-{obs}" if obs and obs != "paper" else init
+            if init_name not in agents[:i]:
+                raise ConfigError(
+                    f"reproduce.agents: {name!r} starts from {init_name!r}, which must come before it"
+                )
 
 
 def save_config(cfg: ExperimentConfig, path: Path) -> None:

@@ -69,6 +69,21 @@ def open_run(
     return run, cfg
 
 
+def discard_if_untouched(run: Path, folder_existed: bool) -> bool:
+    """Undo :func:`open_run` of a new run folder that a failed command left with nothing but its
+    config.yaml (and empty folders), so the same folder can be used again with another config.
+    Returns whether it was undone."""
+    files = [p for p in run.rglob("*") if not p.is_dir()] if run.is_dir() else []
+    if [p.relative_to(run) for p in files] != [Path("config.yaml")]:
+        return False
+    files[0].unlink()
+    for d in sorted((p for p in run.rglob("*") if p.is_dir()), reverse=True):
+        d.rmdir()
+    if not folder_existed:
+        run.rmdir()
+    return True
+
+
 def overlay(cfg: ExperimentConfig, preset: str) -> ExperimentConfig:
     """``cfg`` with an agent preset (agent1..agent5: classifier, mode, episode length) on top."""
     raw = load_raw(preset)

@@ -235,8 +235,13 @@ def train_agent(
 
 
 def evaluate_agent(cfg: ExperimentConfig, run: Path, agent: str) -> dict[str, Any]:
-    """The agent and every baseline on the same saved start poses: ``eval/<agent>/<policy>/``
-    (steps.csv, metrics.json), figures and ``eval/<agent>/summary.json``."""
+    """The agent and every baseline on the same saved start poses (one list per scene mode, so
+    every agent of a mode and its baselines see the same starts): ``eval/<agent>/<policy>/``
+    (steps.csv, metrics.json), figures and ``eval/<agent>/summary.json``.
+
+    A policy's metrics are reused on a rerun only while the files they came from are unchanged
+    (the classifier's and the agent's checkpoint hashes are stored with them).
+    """
     from tqdm import tqdm
 
     from nbv.agent.sac import agent_dir, validation_starts
@@ -244,46 +249,55 @@ def evaluate_agent(cfg: ExperimentConfig, run: Path, agent: str) -> dict[str, An
     from nbv.evaluate import plots
     from nbv.evaluate.metrics import evaluate_episodes, to_episodes
     from nbv.evaluate.rollout import rollout
-    from nbv.io import read_json
-    from nbv.policies import BASELINES, DESCRIPTIONS
+    from nbv.io import file_sha256, read_json
+    from nbv.policies import BASELINES, DESCRIPTIONS, knowledge
 
     name, acfg = agent_config(cfg, agent)
     # the paper's evaluation: fixed-length episodes, no stopping rule
     acfg = with_overrides(acfg, "env.confidence_threshold=0.0")
-    out = run / "eval" / name
-    out.mkdir(parents=True, exist_ok=True)
+    e = acfg.eval
+    for policy_name in e.policies:  # every check before the first write
+        if policy_name != "agent" and policy_name not in BASELINES:
+            raise ConfigError(
+                f"eval.policies: invalid value {policy_name!r} (allowed: agent, {', '.join(BASELINES)})"
+            )
+    best = agent_dir(run, name) / "best_model.zip"
+    if "agent" in e.policies and not best.exists():
+        raise DataError(
+            f"agent {name!r} is not trained in {str(run)!r}: run `nbv agent train --agent {agent} --run {run}` first"
+        )
     t0 = time.perf_counter()
     env = NextBestViewEnv(acfg, run=run, threads=1)
-    e = acfg.eval
+    out = run / "eval" / name
+    classifier_hash = file_sha256(run / "classifiers" / acfg.env.classifier / "best.pt")
     try:
         eval_cfg = with_overrides(
             acfg,
             f"agent.val_episodes_per_object={e.episodes_per_object}",
             f"seed={acfg.seed + 7919}",
         )
-        starts = validation_starts(eval_cfg, env.n_classes, out / "starts.npz")
+        starts = validation_starts(
+            eval_cfg, env.n_classes, run / "eval" / f"starts_{acfg.scene.mode}.npz"
+        )
         results: dict[str, Any] = {}
         for policy_name in e.policies:
             pdir = out / policy_name
+            inputs = {"classifier_sha256": classifier_hash}
+            if policy_name == "agent":
+                inputs["agent_sha256"] = file_sha256(best)
             if (pdir / "metrics.json").exists():
-                results[policy_name] = read_json(pdir / "metrics.json", "evaluation metrics")
-                continue
+                done = read_json(pdir / "metrics.json", "evaluation metrics")
+                if done.get("inputs") == inputs:
+                    results[policy_name] = done
+                    continue
+                log(f"[eval {name}/{policy_name}] the checkpoints changed since: evaluating again")
             if policy_name == "agent":
                 from stable_baselines3 import SAC
 
-                best = agent_dir(run, name) / "best_model.zip"
-                if not best.exists():
-                    raise DataError(
-                        f"agent {name!r} is not trained in {str(run)!r}: run `nbv agent train --agent {agent} --run {run}` first"
-                    )
                 policy: Any = SAC.load(best, device=acfg.agent.device)
-            elif policy_name in BASELINES:
+            else:
                 policy = BASELINES[policy_name](
                     env, seed=acfg.seed, candidates=e.greedy_candidates, steps=e.steps
-                )
-            else:
-                raise ConfigError(
-                    f"eval.policies: invalid value {policy_name!r} (allowed: agent, {', '.join(BASELINES)})"
                 )
             bar = tqdm(
                 total=len(starts["object"]),
@@ -297,16 +311,19 @@ def evaluate_agent(cfg: ExperimentConfig, run: Path, agent: str) -> dict[str, An
             table = {k: np.array([r[k] for r in rows]) for k in rows[0]}
             metrics = evaluate_episodes(to_episodes(table), env.n_classes)
             metrics["description"] = DESCRIPTIONS.get(policy_name, policy_name)
+            metrics["knows"] = knowledge(policy_name, acfg.env.observation)._asdict()
+            metrics["deployable"] = knowledge(policy_name, acfg.env.observation).deployable
+            metrics["inputs"] = inputs
             atomic_write_json(pdir / "metrics.json", metrics)
             results[policy_name] = metrics
     finally:
         env.close()
     names = env.scene.object_set.names
-    plots.accuracy_vs_views(
-        {p: m["accuracy_vs_views"] for p, m in results.items()},
-        out / "accuracy_vs_views.png",
-        f"{name}: accuracy after k views ({cfg.name})",
-        cis={p: m.get("accuracy_vs_views_ci95", {}) for p, m in results.items()},
+    plots.accuracy_vs_actions(
+        {p: m["accuracy_vs_actions"] for p, m in results.items()},
+        out / "accuracy_vs_actions.png",
+        f"{name}: accuracy after k actions ({cfg.name})",
+        cis={p: m["accuracy_vs_actions_ci95"] for p, m in results.items()},
     )
     if "agent" in results:
         cm = np.array(results["agent"]["confusion_best_pose_oracle"])
@@ -331,6 +348,7 @@ def evaluate_agent(cfg: ExperimentConfig, run: Path, agent: str) -> dict[str, An
         "observation": acfg.env.observation,
         "episodes_per_object": e.episodes_per_object,
         "steps": e.steps,
+        "greedy_candidates": e.greedy_candidates,
         "policies": {p: _headline(m) for p, m in results.items()},
     }
     atomic_write_json(out / "summary.json", summary)
@@ -339,16 +357,26 @@ def evaluate_agent(cfg: ExperimentConfig, run: Path, agent: str) -> dict[str, An
 
 
 def _headline(m: dict[str, Any]) -> dict[str, Any]:
-    av = m["accuracy_vs_views"]
+    av = m["accuracy_vs_actions"]
+    keys = (
+        "description",
+        "knows",
+        "deployable",
+        "new_views_per_episode",
+        "refused_actions",
+        "out_of_view_actions",
+        "renders_per_episode",
+        "classifier_calls_per_episode",
+        "accuracy_start_view",
+        "accuracy_best_pose_oracle",
+    )
     return {
-        "description": m.get("description", ""),
+        **{k: m[k] for k in keys},
         "c_diff": m["c_diff"]["mean"],
         "conf_true": m["conf_true"]["mean"],
-        "accuracy_start_view": m["accuracy_start_view"],
-        "accuracy_best_pose_oracle": m["accuracy_best_pose_oracle"],
         "accuracy_most_confident": av["most_confident"][-1],
         "accuracy_fused": av["fused"][-1],
-        "accuracy_fused_ci95": m.get("accuracy_vs_views_ci95", {}).get("fused", [[None, None]])[-1],
+        "accuracy_fused_ci95": m["accuracy_vs_actions_ci95"]["fused"][-1],
     }
 
 
@@ -375,10 +403,10 @@ def _best_pose_umap(
     steps_csv: Path, names: tuple[str, ...], path: Path, title: str, seed: int
 ) -> None:
     from nbv.evaluate import plots
-    from nbv.evaluate.metrics import to_episodes
+    from nbv.evaluate.metrics import best_step, to_episodes
 
     ep = to_episodes(read_steps(steps_csv))
-    best = np.argmax(ep.c_diff, axis=1)
+    best = best_step(ep)
     probs = ep.probs[np.arange(len(best)), best]
     plots.umap_embedding(probs, ep.true, list(names), path, title, seed=seed)
 

@@ -4,8 +4,9 @@ that include the replay buffer, and resume.
 Layout of one agent: ``agents/<name>/``
   ``config.yaml`` (the agent's resolved config), ``checkpoint/model.zip`` +
   ``checkpoint/replay_buffer.pkl`` + ``checkpoint/state.json`` (resume), ``best_model.zip`` (best
-  validation), ``validation.csv``, ``val_starts.npz`` (the fixed validation start poses),
-  ``training.json`` (steps, wall time, steps/s), ``tensorboard/``.
+  validation), ``validation.csv``,
+  ``training.json`` (steps, wall time, steps/s), ``tensorboard/``; beside the agents,
+  ``agents/val_starts_<mode>.npz``: the fixed validation start poses of every agent of that mode.
 """
 
 from __future__ import annotations
@@ -93,8 +94,9 @@ def make_vec_env(cfg: ExperimentConfig, run: Path, seed: int) -> Any:
 
 
 def validation_starts(cfg: ExperimentConfig, n_classes: int, path: Path) -> dict[str, np.ndarray]:
-    """The fixed list of validation starts (object, pose), made once and saved, so every
-    validation of every agent of a run sees the same start poses."""
+    """The fixed list of starts (object, pose), made once and saved at ``path``: the same file for
+    every agent of a scene mode, so they are validated (and evaluated) from the same poses. The
+    poses depend on the scene and ``cfg.seed`` only, not on the agent."""
     if path.exists():
         with np.load(path) as z:
             return {k: z[k] for k in z.files}
@@ -153,7 +155,6 @@ def train_agent(
     from nbv.evaluate.plots import validation_curves
 
     out = agent_dir(run, name)
-    out.mkdir(parents=True, exist_ok=True)
     ckpt = out / "checkpoint"
     clf = run / "classifiers" / cfg.env.classifier / "best.pt"
     if not clf.exists():
@@ -168,13 +169,15 @@ def train_agent(
             raise DataError(
                 f"agent {name!r} starts from agent {cfg.agent.init_from!r}, which is not trained in {str(run)!r}"
             )
+    out.mkdir(parents=True, exist_ok=True)  # after the checks: a refused call writes nothing
     save_config(cfg, out / "config.yaml")
     a = cfg.agent
     torch.set_num_threads(1)
     vec = make_vec_env(cfg, run, cfg.seed)
     val_env = NextBestViewEnv(cfg, run=run, threads=1)
     n_classes = val_env.n_classes
-    starts = validation_starts(cfg, n_classes, out / "val_starts.npz")
+    # one list per scene mode: every agent of the mode is validated from the same starts
+    starts = validation_starts(cfg, n_classes, run / "agents" / f"val_starts_{cfg.scene.mode}.npz")
     state_path = ckpt / "state.json"
     state: dict[str, Any] = json.loads(state_path.read_text()) if state_path.exists() else {}
     rows: list[dict[str, Any]] = state.get("validation", [])

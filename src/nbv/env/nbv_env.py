@@ -4,7 +4,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, NamedTuple, Protocol
 
 import gymnasium as gym
 import numpy as np
@@ -14,7 +14,16 @@ from nbv.classifier.metrics import confidence_difference, fuse_probabilities
 from nbv.config import ExperimentConfig, load_config
 from nbv.errors import ConfigError, DataError
 from nbv.geometry import normalize_quat, quat_multiply, rotvec_to_quat
-from nbv.sim.scene import PoseResult, Scene, View
+from nbv.sim.scene import PoseResult, Scene, SceneState, View
+
+
+class Preview(NamedTuple):
+    """What :meth:`NextBestViewEnv.look_ahead` saw for one action."""
+
+    reachable: bool
+    in_view: bool
+    probabilities: np.ndarray | None  # None: the pose would be refused (no new view)
+    achieved_pose: np.ndarray
 
 
 class ProbabilityModel(Protocol):
@@ -63,14 +72,20 @@ class NextBestViewEnv(gym.Env):
     ``Box(float32)``: the achieved pose (position scaled so the action box is [-1, 1]^3, clipped to
     [-2, 2]; quaternion) followed by: ``paper`` - C_diff (1; needs the true label);
     ``paper_code`` - C_diff and the true class one-hot (as the released code); ``deployable`` -
-    the class probabilities (n; no ground truth), fused over the episode's views if
-    ``fuse_probabilities``.
+    the class probabilities (n; no ground truth), fused over the episode's new views (the start
+    view and each reached, in-view step's) if ``fuse_probabilities``.
 
     ## Rewards
     ``reward_scale * C_diff`` (default 10, range [-10, 10]); ``out_of_view_penalty`` (default -10)
     when the image border cuts the object; ``unreachable_penalty`` when the arm cannot reach the
     pose; 0 on an episode's first step when ``first_step_reward == "zero"`` (released code).
     The terms are in ``info["reward_terms"]``.
+
+    ## Info
+    Per step: the probabilities of the current view (and fused), the label-based C_diff and
+    true-class confidence, the commanded and achieved pose, ``reachable`` (False: refused, the
+    view is unchanged), ``in_view``, ``new_view`` (this step brought a new view that was fused),
+    and the episode's ``renders`` and ``classifier_calls`` so far (:meth:`look_ahead` included).
 
     ## Starting State
     The next object (``object_order``: ascending, descending or random) at a random pose of the
@@ -131,6 +146,10 @@ class NextBestViewEnv(gym.Env):
         self._pending = ""  # "reset" / "step" between begin_* and end_*
         self._needs_probs = False  # begin_step returned a view to classify
         self._clipped = 0
+        self._new_view = False  # the last classified image was a new view (fused)
+        self._renders = 0  # this episode's renders and classifications (look-ahead included)
+        self._calls = 0
+        self._previews: dict[bytes, tuple[PoseResult, View | None, SceneState]] = {}
 
     # ------------------------------------------------------------------ action -> pose
     def action_to_pose(self, action: np.ndarray) -> np.ndarray:
@@ -157,41 +176,68 @@ class NextBestViewEnv(gym.Env):
         return np.clip(a, -1.0, 1.0), clipped
 
     # ------------------------------------------------------------------ observe
-    def _look(
-        self, pose: np.ndarray, warm_start: bool, start: PoseResult | None = None
-    ) -> np.ndarray | None:
-        """Move and render; the view to classify, or None when a refused pose left it unchanged."""
-        if self._view is not None and self._steps > 0:
-            # a pose the arm cannot reach is refused: the arm stays, the view is unchanged (no
-            # render, no classification, nothing new to fuse), and the reward is the penalty
-            result = self.scene.move_to(
-                pose,
-                warm_start=warm_start,
-                refuse_unreachable=True,
-                restarts=self.cfg.env.step_ik_restarts,
-            )
-            if not result.reachable:
-                self._view = self._view._replace(pose=result)
-                return None
-            self._view = self.scene.observe(result, visibility=self.cfg.env.visible_fraction)
-        elif start is not None:  # the start pose search has already moved the arm there
-            self._view = self.scene.observe(start, visibility=self.cfg.env.visible_fraction)
-        else:
-            self._view = self.scene.view(
-                pose, visibility=self.cfg.env.visible_fraction, warm_start=warm_start
-            )
-        return self._view.image
+    def _move(self, pose: np.ndarray) -> PoseResult:
+        """A step's move: from the current joints, ``env.step_ik_restarts`` random restarts, and a
+        pose the arm cannot reach is refused (the arm stays where it is)."""
+        return self.scene.move_to(
+            pose,
+            warm_start=True,
+            refuse_unreachable=True,
+            restarts=self.cfg.env.step_ik_restarts,
+        )
+
+    def _observe(self, result: PoseResult) -> View:
+        self._renders += 1
+        return self.scene.observe(result, visibility=self.cfg.env.visible_fraction)
+
+    def look_ahead(self, action: Any) -> Preview:
+        """What ``step(action)`` would see now, without taking the step.
+
+        The same move as a step (refusal, ``env.step_ik_restarts``, warm start from the current
+        joints), rendered and classified; then the arm and the object are put back exactly as
+        they were. A ``step`` with the same action right after executes the previewed solution
+        (its joints and its view), not a new IK solve. The renders and classifications count in
+        ``info["renders"]`` and ``info["classifier_calls"]``. Used by the look-ahead baselines;
+        it needs the simulator, which a deployed system does not have.
+        """
+        if self._view is None or self._pending:
+            raise RuntimeError("look_ahead() needs reset() first and no step half done")
+        a, _ = self._check_action(action)
+        before = self.scene.state()
+        try:
+            result = self._move(self.action_to_pose(a))
+            view, probs = None, None
+            if result.reachable:
+                view = self._observe(result)
+                probs = np.asarray(
+                    self.classifier.predict_proba(view.image[None])[0], dtype=np.float64
+                )
+                self._calls += 1
+            after = self.scene.state()
+        finally:
+            self.scene.restore(before)
+        self._previews[a.tobytes()] = (result, view, after)
+        return Preview(
+            result.reachable, bool(view is not None and view.in_view), probs, result.achieved.copy()
+        )
 
     def _classified(self, probs: np.ndarray | None) -> None:
-        """Take the classifier's probabilities for the view :meth:`_look` returned (None: none)."""
+        """Take the classifier's probabilities for the view just rendered (None: no new image).
+
+        Only new views are fused: the start view, and a step's view when the arm reached the
+        pose and the object is fully in view (a refused step keeps the old view; a cut-off view
+        is classified for the reward but not fused)."""
+        assert self._view is not None
         if probs is None:
+            self._new_view = False
             return
+        self._calls += 1
         self._probs = np.asarray(probs, dtype=np.float64).reshape(self.n_classes)
-        self._fused = (
-            fuse_probabilities([self._fused, self._probs])
-            if self._steps > 0
-            else self._probs.copy()
-        )
+        self._new_view = self._steps == 0 or self._view.in_view
+        if self._steps == 0:
+            self._fused = self._probs.copy()
+        elif self._new_view:
+            self._fused = fuse_probabilities([self._fused, self._probs])
 
     def _classify(self, image: np.ndarray | None) -> np.ndarray | None:
         return None if image is None else self.classifier.predict_proba(image[None])[0]
@@ -236,6 +282,9 @@ class NextBestViewEnv(gym.Env):
             "reachable": v.pose.reachable,
             "in_view": v.in_view,
             "step": self._steps,
+            "new_view": self._new_view,
+            "renders": self._renders,
+            "classifier_calls": self._calls,
         }
         if self.cfg.env.visible_fraction:
             info["visible_fraction"] = v.visible_fraction
@@ -295,15 +344,15 @@ class NextBestViewEnv(gym.Env):
         self._object = int(options["object"]) if "object" in options else self._next_object()
         self.scene.set_object(self._object)
         self._steps = 0
-        self._view = None
+        self._renders = self._calls = 0
+        self._previews.clear()
         if "pose" in options:
-            image = self._look(np.asarray(options["pose"], dtype=np.float64), warm_start=False)
-        else:
-            start = self._start()
-            image = self._look(start.commanded, warm_start=False, start=start)
+            pose = np.asarray(options["pose"], dtype=np.float64)
+            self._view = self._observe(self.scene.move_to(pose, warm_start=False))
+        else:  # the start pose search has already moved the arm there
+            self._view = self._observe(self._start())
         self._pending = "reset"
-        assert image is not None
-        return image
+        return self._view.image
 
     def end_reset(self, probs: np.ndarray | None) -> tuple[np.ndarray, dict[str, Any]]:
         """Finish :meth:`begin_reset` with the start view's class probabilities."""
@@ -323,7 +372,20 @@ class NextBestViewEnv(gym.Env):
         a, clipped = self._check_action(action)
         self._steps += 1
         self._clipped = clipped
-        image = self._look(self.action_to_pose(a), warm_start=True)
+        previewed = self._previews.pop(a.tobytes(), None)
+        self._previews.clear()  # the arm moves: every other preview is stale
+        if previewed is None:
+            result = self._move(self.action_to_pose(a))
+            view = self._observe(result) if result.reachable else None
+        else:
+            result, view, state = previewed
+            if view is not None:
+                self.scene.restore(state)
+        assert self._view is not None
+        # a pose the arm cannot reach is refused: the arm stays, the view is unchanged (no
+        # render, no classification, nothing new to fuse), and the reward is the penalty
+        self._view = self._view._replace(pose=result) if view is None else view
+        image = None if view is None else view.image
         self._pending = "step"
         self._needs_probs = image is not None
         return image

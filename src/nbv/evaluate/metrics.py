@@ -1,10 +1,12 @@
 """Evaluation metrics, pure numpy, computed from the per-step table (``steps.csv``).
 
 Two kinds of decisions are kept apart (ARCHITECTURE: "two ways to observe"):
-- label-chosen ("oracle"): the paper's best pose = the view with the largest C_diff, which needs
-  the true label. It is shown, and named, as an oracle.
-- label-free: the view the classifier itself is most confident about, and the class probabilities
-  fused over the views so far (product rule). A deployed system can make these decisions.
+- label-chosen ("oracle"): the paper's best pose = the view after the action (1..T) with the
+  largest C_diff, which needs the true label. It is shown, and named, as an oracle.
+- label-free: the new view the classifier itself is most confident about, and the class
+  probabilities fused over the new views so far (product rule). A deployed system can make these
+  decisions. A new view is the start view or a step's view where the arm reached the pose and the
+  object is fully in view; a refused step repeats the old view and is not counted again.
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ from nbv.classifier.metrics import confusion_matrix
 
 
 class Episodes(NamedTuple):
-    """Per-episode arrays (E episodes, T+1 steps; step 0 = the start pose)."""
+    """Per-episode arrays (E episodes, T+1 steps; step 0 = the start pose, step t = after action t)."""
 
     object: np.ndarray  # (E,)
     true: np.ndarray  # (E,)
@@ -26,11 +28,19 @@ class Episodes(NamedTuple):
     max_prob: np.ndarray  # (E, T+1)
     pred: np.ndarray  # (E, T+1)
     probs: np.ndarray  # (E, T+1, C)
+    new_view: np.ndarray  # (E, T+1) bool: a new view was fused at this step (step 0 always)
+    reachable: np.ndarray  # (E, T+1) bool: False = the action was refused (the view is the old one)
+    in_view: np.ndarray  # (E, T+1) bool
+    renders: np.ndarray  # (E,) renders in the episode (look-ahead included)
+    classifier_calls: np.ndarray  # (E,) images classified in the episode (look-ahead included)
+
+
+_STEP_COLUMNS = ("c_diff", "conf_true", "max_prob", "pred", "new_view", "reachable", "in_view")
 
 
 def to_episodes(table: dict[str, np.ndarray]) -> Episodes:
-    """Group the step rows of ONE policy into episodes (padded with the last step if an episode
-    ended early)."""
+    """Group the step rows of ONE policy into episodes (an episode that ended early is padded
+    with its last view: no new view, nothing refused)."""
     keys = np.stack([table["object"], table["episode"]], axis=1)
     uniq, inverse = np.unique(keys, axis=0, return_inverse=True)
     inverse = inverse.reshape(-1)
@@ -38,18 +48,27 @@ def to_episodes(table: dict[str, np.ndarray]) -> Episodes:
     T = int(steps.max()) + 1
     n_cls = sum(1 for k in table if k.startswith("p") and k[1:].isdigit())
     E = len(uniq)
-    out = {k: np.full((E, T), np.nan) for k in ("c_diff", "conf_true", "max_prob", "pred")}
-    probs = np.full((E, T, n_cls), np.nan)
+    source = {"pred": "predicted_class"}
+    out = {k: np.full((E, T), np.nan) for k in _STEP_COLUMNS}
+    present = np.zeros((E, T), dtype=bool)
+    present[inverse, steps] = True
     for k in out:
-        out[k][inverse, steps] = table["predicted_class" if k == "pred" else k]
+        out[k][inverse, steps] = np.asarray(table[source.get(k, k)], dtype=np.float64)
+    probs = np.full((E, T, n_cls), np.nan)
     probs[inverse, steps] = np.stack([table[f"p{c}"] for c in range(n_cls)], axis=1)
-    for t in range(1, T):  # pad early-terminated episodes with their last step
-        miss = np.isnan(out["c_diff"][:, t])
+    for t in range(1, T):  # pad early-terminated episodes with their last view
+        miss = ~present[:, t]
         for k in out:
             out[k][miss, t] = out[k][miss, t - 1]
+        out["new_view"][miss, t] = 0.0
+        out["reachable"][miss, t] = 1.0
         probs[miss, t] = probs[miss, t - 1]
     true = np.zeros(E, dtype=np.int64)
     true[inverse] = table["true_class"]
+    counters = {}
+    for k in ("renders", "classifier_calls"):
+        counters[k] = np.zeros(E, dtype=np.int64)
+        np.maximum.at(counters[k], inverse, np.asarray(table[k], dtype=np.int64))
     return Episodes(
         uniq[:, 0].astype(np.int64),
         true,
@@ -58,19 +77,34 @@ def to_episodes(table: dict[str, np.ndarray]) -> Episodes:
         out["max_prob"],
         out["pred"].astype(np.int64),
         probs,
+        out["new_view"].astype(bool),
+        out["reachable"].astype(bool),
+        out["in_view"].astype(bool),
+        counters["renders"],
+        counters["classifier_calls"],
     )
+
+
+def best_step(ep: Episodes, k: int | None = None) -> np.ndarray:
+    """The paper's best pose, chosen with the label: per episode the action t in 1..k (default
+    all) after which C_diff was largest (the first such on ties). The start pose is not a
+    candidate, so the best change can be negative. A refused action leaves the previous view,
+    which is then the view after that action."""
+    k = ep.c_diff.shape[1] - 1 if k is None else k
+    if k < 1:
+        raise ValueError("the best pose needs at least one action")
+    return 1 + np.argmax(ep.c_diff[:, 1 : k + 1], axis=1)
 
 
 def paper_table(ep: Episodes, metric: str) -> dict[str, Any]:
     """The paper's evaluation table for ``metric`` (``c_diff`` or ``conf_true``): per object the
     start value, first chosen pose (value, change), best pose (value, change; chosen with the
-    label), steps to the best pose; and the average over objects."""
+    label among actions 1..T), steps to the best pose (the mean of the per-episode integer step
+    1..T); and the mean over objects of each column (the paper: 4.28 steps = 77 / 18)."""
     values = getattr(ep, metric)
-    best_step = np.argmax(
-        ep.c_diff, axis=1
-    )  # the paper's best pose: largest C_diff (needs the label)
+    best = best_step(ep)
     rows = np.arange(len(values))
-    start, first, best = values[:, 0], values[:, 1], values[rows, best_step]
+    start, first, best_value = values[:, 0], values[:, 1], values[rows, best]
     per_object = {}
     for o in np.unique(ep.object):
         m = ep.object == o
@@ -78,9 +112,9 @@ def paper_table(ep: Episodes, metric: str) -> dict[str, Any]:
             "start": float(start[m].mean()),
             "first": float(first[m].mean()),
             "first_change": float((first - start)[m].mean()),
-            "best": float(best[m].mean()),
-            "best_change": float((best - start)[m].mean()),
-            "steps_to_best": float(best_step[m].mean()),
+            "best": float(best_value[m].mean()),
+            "best_change": float((best_value - start)[m].mean()),
+            "steps_to_best": float(best[m].mean()),
             "episodes": int(m.sum()),
         }
     mean = {
@@ -92,23 +126,34 @@ def paper_table(ep: Episodes, metric: str) -> dict[str, Any]:
 
 
 def decide(ep: Episodes, k: int, rule: str) -> np.ndarray:
-    """The class decided after views 0..k by ``rule``: ``most_confident`` (label-free), ``fused``
-    (label-free, product of probabilities), ``oracle_best`` (the largest C_diff: needs the label)."""
+    """The class decided after actions 1..k (k = 0: the start view alone) by ``rule``:
+
+    - ``most_confident`` (label-free): the prediction of the new view with the largest max
+      probability;
+    - ``fused`` (label-free): the arg-max of the product of the new views' probabilities;
+    - ``oracle_best`` (needs the label): the prediction at :func:`best_step` over actions 1..k.
+
+    Only new views count (the start view, and reached, in-view steps): a refused action repeats
+    the old view and is not counted again.
+    """
     rows = np.arange(len(ep.true))
+    new = ep.new_view[:, : k + 1]
     if rule == "most_confident":
-        return ep.pred[rows, np.argmax(ep.max_prob[:, : k + 1], axis=1)]
+        score = np.where(new, ep.max_prob[:, : k + 1], -np.inf)
+        return ep.pred[rows, np.argmax(score, axis=1)]
     if rule == "oracle_best":
-        return ep.pred[rows, np.argmax(ep.c_diff[:, : k + 1], axis=1)]
+        return ep.pred[:, 0] if k == 0 else ep.pred[rows, best_step(ep, k)]
     if rule == "fused":
-        logp = np.log(np.clip(ep.probs[:, : k + 1], 1e-12, 1.0)).sum(axis=1)
-        return np.argmax(logp, axis=1)
+        logp = np.log(np.clip(ep.probs[:, : k + 1], 1e-12, 1.0))
+        return np.argmax(np.where(new[..., None], logp, 0.0).sum(axis=1), axis=1)
     raise ValueError(f"unknown decision rule {rule!r}")
 
 
 DECISION_RULES = ("most_confident", "fused", "oracle_best")
 
 
-def accuracy_vs_views(ep: Episodes) -> dict[str, list[float]]:
+def accuracy_vs_actions(ep: Episodes) -> dict[str, list[float]]:
+    """Accuracy of each decision rule after k = 0..T actions."""
     T = ep.c_diff.shape[1]
     return {
         rule: [float(np.mean(decide(ep, k, rule) == ep.true)) for k in range(T)]
@@ -130,7 +175,7 @@ def bootstrap_ci(
     return float(np.quantile(means, a)), float(np.quantile(means, 1.0 - a))
 
 
-def accuracy_ci_vs_views(ep: Episodes) -> dict[str, list[list[float]]]:
+def accuracy_ci_vs_actions(ep: Episodes) -> dict[str, list[list[float]]]:
     T = ep.c_diff.shape[1]
     return {
         rule: [list(bootstrap_ci(decide(ep, k, rule) == ep.true)) for k in range(T)]
@@ -142,14 +187,20 @@ def evaluate_episodes(ep: Episodes, n_classes: int) -> dict[str, Any]:
     """Everything metrics.json holds for one policy."""
     T = ep.c_diff.shape[1] - 1
     best_pred = decide(ep, T, "oracle_best")
+    actions = ep.reachable[:, 1:]
     return {
         "episodes": int(len(ep.true)),
         "steps": T,
+        "new_views_per_episode": float(ep.new_view.sum(axis=1).mean()),
+        "refused_actions": float(np.mean(~actions)),
+        "out_of_view_actions": float(np.mean(actions & ~ep.in_view[:, 1:])),
+        "renders_per_episode": float(ep.renders.mean()),
+        "classifier_calls_per_episode": float(ep.classifier_calls.mean()),
         "c_diff": paper_table(ep, "c_diff"),
         "conf_true": paper_table(ep, "conf_true"),
         "accuracy_start_view": float(np.mean(ep.pred[:, 0] == ep.true)),
         "accuracy_best_pose_oracle": float(np.mean(best_pred == ep.true)),
-        "accuracy_vs_views": accuracy_vs_views(ep),
-        "accuracy_vs_views_ci95": accuracy_ci_vs_views(ep),
+        "accuracy_vs_actions": accuracy_vs_actions(ep),
+        "accuracy_vs_actions_ci95": accuracy_ci_vs_actions(ep),
         "confusion_best_pose_oracle": confusion_matrix(ep.true, best_pred, n_classes).tolist(),
     }

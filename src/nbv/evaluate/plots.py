@@ -113,14 +113,15 @@ def validation_curves(run: Path) -> Path | None:
     return path
 
 
-def accuracy_vs_views(
+def accuracy_vs_actions(
     curves: dict[str, dict[str, list[float]]],
     path: Path,
     title: str,
     cis: dict[str, dict[str, list[list[float]]]] | None = None,
 ) -> None:
-    """Accuracy after k views for every policy, one panel per decision rule (two label-free, one
-    oracle); shaded: 95 % bootstrap intervals over episodes."""
+    """Accuracy after k actions for every policy, one panel per decision rule (two label-free, one
+    oracle); shaded: 95 % bootstrap intervals over episodes. The label-free rules use the new
+    views among the k actions (a refused or cut-off view adds nothing)."""
     plt = _plt()
     fig, axes = plt.subplots(1, 3, figsize=(12, 3.6), sharey=True)
     styles = {
@@ -140,7 +141,7 @@ def accuracy_vs_views(
                     range(len(lo)), 100 * lo, 100 * hi, color=line.get_color(), alpha=0.12
                 )
         ax.set_title(label, fontsize=9)
-        ax.set_xlabel("views after the start (k)")
+        ax.set_xlabel("actions after the start view (k)")
         ax.grid(alpha=0.3)
     axes[0].set_ylabel("accuracy (%)")
     axes[-1].legend(fontsize=7)

@@ -156,74 +156,12 @@ def build_markdown(run: Path, seeds: list[Path] | None = None) -> str:
     else:
         out += ["(no agent trained yet)", ""]
 
-    out += ["## 3. Evaluation (paper Table III: agent 5, robot mode, true-class confidence)", ""]
-    for summary_path in sorted((run / "eval").glob("*/summary.json")):
-        s = _load(summary_path)
-        agent = s["agent"]
-        m = _load(run / "eval" / agent / "agent" / "metrics.json")
-        out += [
-            f"### {agent} ({s['mode']} mode, classifier {s['classifier']}, observation `{s['observation']}`, "
-            f"{s['episodes_per_object']} start poses per object, {s['steps']} actions)",
-            "",
-        ]
-        if m:
-            ours = m["conf_true"]["mean"]
-            cd = m["c_diff"]["mean"]
-            out += [
-                "| | start | first pose (change) | best pose (change) | steps to best |",
-                "|---|---|---|---|---|",
-                f"| paper, agent 5, true-class confidence | {PAPER_EVAL['start']:.2f} | {PAPER_EVAL['first']:.2f} (+{PAPER_EVAL['first_change']:.2f}) | "
-                f"{PAPER_EVAL['best']:.2f} (+{PAPER_EVAL['best_change']:.2f}) | {PAPER_EVAL['steps_to_best']:.2f} |",
-                f"| ours, true-class confidence | {ours['start']:.2f} | {ours['first']:.2f} ({ours['first_change']:+.2f}) | "
-                f"{ours['best']:.2f} ({ours['best_change']:+.2f}) | {ours['steps_to_best']:.2f} |",
-                f"| ours, confidence difference | {cd['start']:.2f} | {cd['first']:.2f} ({cd['first_change']:+.2f}) | "
-                f"{cd['best']:.2f} ({cd['best_change']:+.2f}) | {cd['steps_to_best']:.2f} |",
-                "",
-                f"Best-pose accuracy (pose chosen with the label, an oracle): ours {_pct(m['accuracy_best_pose_oracle'])} % "
-                f"(paper {PAPER_ACCURACY_BEST} %); a single start view: ours {_pct(m['accuracy_start_view'])} % "
-                f"(paper, single random views: {PAPER_ACCURACY_SINGLE} %).",
-                "",
-            ]
-            names = _class_names(run)
-            out += [
-                "<details><summary>per object (true-class confidence, agent)</summary>",
-                "",
-                "| object | start | first (change) | best (change) | steps to best |",
-                "|---|---|---|---|---|",
-            ]
-            for k, v in m["conf_true"]["per_object"].items():
-                label = names[int(k)] if int(k) < len(names) else k
-                out.append(
-                    f"| {label} | {v['start']:.2f} | {v['first']:.2f} ({v['first_change']:+.2f}) | "
-                    f"{v['best']:.2f} ({v['best_change']:+.2f}) | {v['steps_to_best']:.2f} |"
-                )
-            out += ["", "</details>", ""]
-        out += [
-            "Decisions after all views, for every policy on the same start poses. Only the first two columns "
-            "are decisions a deployed system could make (no label).",
-            "",
-            "| policy | what it knows | fused probabilities [95 % CI] | most confident view | start view only | best pose by C_diff (oracle) | mean best C_diff |",
-            "|---|---|---|---|---|---|---|",
-        ]
-        for p, h in s["policies"].items():
-            out.append(
-                f"| {p} | {h['description']} | {_pct(h['accuracy_fused'])}{_ci(h)} | {_pct(h['accuracy_most_confident'])} | "
-                f"{_pct(h['accuracy_start_view'])} | {_pct(h['accuracy_best_pose_oracle'])} | {h['c_diff']['best']:+.3f} |"
-            )
-        out.append("")
-        for fig in (
-            "accuracy_vs_views.png",
-            "agent_best_pose_confusion.png",
-            "agent_best_pose_umap.png",
-        ):
-            if (run / "eval" / agent / fig).exists():
-                out.append(f"![{agent} {fig}](eval/{agent}/{fig})")
-        out += [
-            "",
-            "Brackets: 95 % bootstrap intervals over the start poses (one training seed; several seeds would also give the spread over training runs).",
-            "",
-        ]
-
+    summaries = [_load(p) for p in sorted((run / "eval").glob("*/summary.json"))]
+    out += ["## 3. Evaluation", ""]
+    if summaries:
+        out += headline(summaries)
+    for s in summaries:
+        out += agent_section(run, s)
     if seeds:
         out += ["### Across seeds", "", *seed_table([run, *seeds])]
 
@@ -237,6 +175,162 @@ def build_markdown(run: Path, seeds: list[Path] | None = None) -> str:
     mach = machine()
     out += ["## 5. Machine", "", *[f"- {k}: {v}" for k, v in mach.items()], ""]
     return "\n".join(out) + "\n"
+
+
+def _yes(flag: bool) -> str:
+    return "yes" if flag else "no"
+
+
+def _knows(h: dict[str, Any]) -> str:
+    k = h["knows"]
+    used = [
+        label
+        for key, label in (
+            ("label_in_observation", "label in its observation"),
+            ("label_in_choice", "label in its choice"),
+            ("simulator_look_ahead", "simulator look-ahead"),
+        )
+        if k[key]
+    ]
+    return "deployable" if not used else "uses " + ", ".join(used)
+
+
+def headline(summaries: list[dict[str, Any]]) -> list[str]:
+    """The comparison that matters: each deployable agent against random views and the fixed
+    sweep on the same start poses (label-free decisions)."""
+    rows = []
+    for s in summaries:
+        if s["observation"] != "deployable":
+            continue
+        for p in ("agent", "random", "sweep"):
+            h = s["policies"].get(p)
+            if h is None:
+                continue
+            label = f"{s['agent']} (learned)" if p == "agent" else p
+            rows.append(
+                f"| {s['mode']} | {label} | {_pct(h['accuracy_fused'])}{_ci(h)} | "
+                f"{_pct(h['accuracy_most_confident'])} | {h['new_views_per_episode']:.1f} | "
+                f"{_pct(h['refused_actions'])} |"
+            )
+    if not rows:
+        return [
+            "No deployable agent evaluated yet (e.g. `nbv evaluate --agent agent5-deployable`): "
+            "the headline compares those with random views and the sweep.",
+            "",
+        ]
+    return [
+        "### Headline: label-free agents against random views and a fixed sweep",
+        "",
+        "Accuracy % after all actions with decisions a deployed system can make (no label, no "
+        "simulator look-ahead), every policy on the same start poses of its mode.",
+        "",
+        "| mode | policy | fused probabilities [95 % CI] | most confident view | new views / episode | refused actions % |",
+        "|---|---|---|---|---|---|",
+        *rows,
+        "",
+        "Brackets: 95 % bootstrap intervals over the start poses (one training seed; `nbv report "
+        "--seeds` gives the spread over training runs). Overlapping intervals mean no detected "
+        "difference.",
+        "",
+    ]
+
+
+def agent_section(run: Path, s: dict[str, Any]) -> list[str]:
+    """The paper's table for one agent (the paper's own row beside agent 5 in robot mode only)
+    and every policy's decisions, with what each policy knows and what it cost."""
+    agent = s["agent"]
+    m = _load(run / "eval" / agent / "agent" / "metrics.json")
+    h_agent = s["policies"].get("agent")
+    knows = _knows(h_agent) if h_agent else ""
+    out = [
+        f"### {agent} ({s['mode']} mode, classifier {s['classifier']}, observation "
+        f"`{s['observation']}`{': ' + knows if knows else ''}; {s['episodes_per_object']} start "
+        f"poses per object, {s['steps']} actions)",
+        "",
+    ]
+    # the paper evaluated agent 5 (robot mode, M_pre(S_robot)) only: its numbers stand beside it
+    paper_agent = agent.partition("-")[0] == "agent5" and s["mode"] == "robot"
+    if m:
+        ours, cd = m["conf_true"]["mean"], m["c_diff"]["mean"]
+        out += [
+            "| | start | first pose (change) | best pose (change) | steps to best |",
+            "|---|---|---|---|---|",
+        ]
+        if paper_agent:
+            p = PAPER_EVAL
+            out.append(
+                f"| paper, agent 5, true-class confidence | {p['start']:.2f} | {p['first']:.2f} (+{p['first_change']:.2f}) | "
+                f"{p['best']:.2f} (+{p['best_change']:.2f}) | {p['steps_to_best']:.2f} |"
+            )
+        out += [
+            f"| ours, true-class confidence | {ours['start']:.2f} | {ours['first']:.2f} ({ours['first_change']:+.2f}) | "
+            f"{ours['best']:.2f} ({ours['best_change']:+.2f}) | {ours['steps_to_best']:.2f} |",
+            f"| ours, confidence difference | {cd['start']:.2f} | {cd['first']:.2f} ({cd['first_change']:+.2f}) | "
+            f"{cd['best']:.2f} ({cd['best_change']:+.2f}) | {cd['steps_to_best']:.2f} |",
+            "",
+            "Best pose: the view after one of the actions 1..T with the largest C_diff, chosen "
+            "with the true label (the start pose is not a candidate, so a change can be "
+            "negative); steps to best: the mean over objects of the per-object mean action "
+            "index of the best pose, as the paper's 4.28 = 77 / 18. "
+            + (
+                "" if paper_agent else "The paper reports this table for agent 5 (robot mode) only."
+            ),
+            "",
+            f"Best-pose accuracy (pose chosen with the label, an oracle): ours {_pct(m['accuracy_best_pose_oracle'])} %"
+            + (f" (paper, agent 5: {PAPER_ACCURACY_BEST} %)" if paper_agent else "")
+            + f"; a single start view: ours {_pct(m['accuracy_start_view'])} %"
+            + (
+                f" (paper, single random views: {PAPER_ACCURACY_SINGLE} %)." if paper_agent else "."
+            ),
+            "",
+        ]
+        names = _class_names(run)
+        out += [
+            "<details><summary>per object (true-class confidence, agent)</summary>",
+            "",
+            "| object | start | first (change) | best (change) | steps to best |",
+            "|---|---|---|---|---|",
+        ]
+        for k, v in m["conf_true"]["per_object"].items():
+            label = names[int(k)] if int(k) < len(names) else k
+            out.append(
+                f"| {label} | {v['start']:.2f} | {v['first']:.2f} ({v['first_change']:+.2f}) | "
+                f"{v['best']:.2f} ({v['best_change']:+.2f}) | {v['steps_to_best']:.2f} |"
+            )
+        out += ["", "</details>", ""]
+    out += [
+        f"Decisions after all {s['steps']} actions, for every policy on the same start poses, with "
+        "what each policy knows and what it cost per episode (renders and classifier calls "
+        "include the look-ahead; the executed view is classified again). Only the fused and "
+        "most-confident columns are decisions a deployed system could make, and only by a "
+        "policy marked deployable. New views: the start view and each action that the arm "
+        "reached with the object fully in view; the label-free decisions use only those.",
+        "",
+        "| policy | what it does | what it knows | new views | refused % | renders | classifier calls | fused [95 % CI] | most confident view | start view only | best pose by C_diff (oracle) | mean best C_diff |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for p, h in s["policies"].items():
+        out.append(
+            f"| {p} | {h['description']} | {_knows(h)} | {h['new_views_per_episode']:.1f} | "
+            f"{_pct(h['refused_actions'])} | {h['renders_per_episode']:.1f} | "
+            f"{h['classifier_calls_per_episode']:.1f} | {_pct(h['accuracy_fused'])}{_ci(h)} | "
+            f"{_pct(h['accuracy_most_confident'])} | {_pct(h['accuracy_start_view'])} | "
+            f"{_pct(h['accuracy_best_pose_oracle'])} | {h['c_diff']['best']:+.3f} |"
+        )
+    out.append("")
+    for fig in (
+        "accuracy_vs_actions.png",
+        "agent_best_pose_confusion.png",
+        "agent_best_pose_umap.png",
+    ):
+        if (run / "eval" / agent / fig).exists():
+            out.append(f"![{agent} {fig}](eval/{agent}/{fig})")
+    out += [
+        "",
+        "Brackets: 95 % bootstrap intervals over the start poses (one training seed; several seeds would also give the spread over training runs).",
+        "",
+    ]
+    return out
 
 
 def markdown_to_html(md: str, run: Path) -> str:

@@ -26,7 +26,9 @@ def rollout(
     """Run ``policy`` from each saved start (object, pose) for ``steps`` actions.
 
     One row per step, step 0 = the start pose, with the label-free quantities (predicted class,
-    max probability, all probabilities) and the label-based ones (true-class confidence, C_diff),
+    max probability, all probabilities), the label-based ones (true-class confidence, C_diff),
+    whether the step brought a new view (``new_view``: False when the pose was refused or the
+    object is cut by the image border) and the episode's renders and classifier calls so far,
     so every table can be recomputed from the rows.
     """
     rows: list[dict[str, Any]] = []
@@ -64,6 +66,9 @@ def _row(policy: str, obj: int, episode: int, step: int, info: dict[str, Any]) -
         "max_prob": float(probs.max()),
         "reachable": bool(info["reachable"]),
         "in_view": bool(info["in_view"]),
+        "new_view": bool(info["new_view"]),
+        "renders": int(info["renders"]),
+        "classifier_calls": int(info["classifier_calls"]),
     }
     row.update({c: float(v) for c, v in zip(POSE_COLUMNS, info["achieved_pose"], strict=True)})
     row.update({f"p{k}": float(p) for k, p in enumerate(probs)})

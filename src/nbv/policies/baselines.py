@@ -1,28 +1,60 @@
 """Baseline policies with the same ``predict(obs, deterministic)`` interface as an SB3 model.
 
 Each gets the evaluation env (``NextBestViewEnv``) so it can turn poses into actions; ``greedy`` and
-``oracle`` also look ahead with the simulator (they render candidate poses), and ``oracle`` uses the
-true label to choose: it is an upper bound, not a deployable policy.
+``oracle`` also look ahead with the simulator (:meth:`NextBestViewEnv.look_ahead` renders and
+classifies candidate poses, then puts the simulator back), and ``oracle`` uses the true label to
+choose: it is an upper bound, not a deployable policy.
 """
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
 from nbv.classifier.metrics import confidence_difference
 from nbv.geometry import axis_angle_to_quat, normalize_quat, quat_multiply
 
-#: What each baseline knows (shown in the report next to its numbers).
+
+class Knowledge(NamedTuple):
+    """What a policy uses to act, beyond its own observations of the views it was shown."""
+
+    label_in_observation: bool  # its observation needs the true class (C_diff, one-hot)
+    label_in_choice: bool  # it picks its actions with the true class
+    simulator_look_ahead: bool  # it renders poses it does not take
+
+    @property
+    def deployable(self) -> bool:
+        """Could run on a real arm with an unknown object."""
+        return not (self.label_in_observation or self.label_in_choice or self.simulator_look_ahead)
+
+
+#: What each policy knows (shown in the report next to its numbers); the agent's depends on its
+#: observation (:func:`knowledge`).
+KNOWLEDGE = {
+    "start_only": Knowledge(False, False, False),
+    "random": Knowledge(False, False, False),
+    "sweep": Knowledge(False, False, False),
+    "greedy": Knowledge(False, False, True),
+    "oracle": Knowledge(False, True, True),
+}
+
+#: What each policy does (shown in the report next to its numbers).
 DESCRIPTIONS = {
     "agent": "the learned SAC policy",
     "start_only": "stays at the start pose (one view, repeated)",
-    "random": "uniformly random poses",
+    "random": "random poses from the scene's rotation sampler (scene.rotation_sampler) and uniform positions in the action box",
     "sweep": "a fixed sweep: the start pose turned about the vertical axis in equal steps",
     "greedy": "greedy one-step look-ahead over K rendered candidates, most confident view (uses the simulator)",
     "oracle": "best of K rendered candidates by the true-class confidence difference (uses the simulator and the label)",
 }
+
+
+def knowledge(policy: str, observation: str = "deployable") -> Knowledge:
+    """What ``policy`` knows; for ``agent``, what its ``env.observation`` contains."""
+    if policy == "agent":
+        return Knowledge(observation != "deployable", False, False)
+    return KNOWLEDGE[policy]
 
 
 def pose_to_action(env: Any, pose: np.ndarray) -> np.ndarray:
@@ -70,7 +102,7 @@ class RandomViews(Baseline):
     name = "random"
 
     def next_action(self) -> np.ndarray:
-        return self.rng.uniform(-1.0, 1.0, 7).astype(np.float32)
+        return pose_to_action(self.env, self.env.scene.sample_poses(self.rng, 1)[0])
 
 
 class Sweep(Baseline):
@@ -85,22 +117,26 @@ class Sweep(Baseline):
 
 
 class _LookAhead(Baseline):
-    """Render K random candidate poses with the simulator and pick one by ``score``."""
+    """Look ahead at K random candidate poses (drawn like ``random``'s) with the step's own move
+    (:meth:`NextBestViewEnv.look_ahead`) and take the one with the best ``score`` among those the
+    arm reaches with the object in view (the first candidate when none qualifies)."""
 
     def score(self, probs: np.ndarray) -> float:
         raise NotImplementedError
 
     def next_action(self) -> np.ndarray:
         env = self.env
-        actions = self.rng.uniform(-1.0, 1.0, (self.candidates, 7)).astype(np.float32)
+        poses = env.scene.sample_poses(self.rng, self.candidates)
+        actions = [pose_to_action(env, pose) for pose in poses]
         best, best_score = actions[0], -np.inf
         for a in actions:
-            view = env.scene.view(env.action_to_pose(a.astype(np.float64)), visibility=False)
-            if not (view.pose.reachable and view.in_view):
+            seen = env.look_ahead(a)
+            if seen.probabilities is None or not seen.in_view:
                 continue
-            s = self.score(env.classifier.predict_proba(view.image[None])[0])
+            s = self.score(seen.probabilities)
             if s > best_score:
                 best, best_score = a, s
+        self.scored = best_score  # the executed view's score (tests)
         return best
 
 

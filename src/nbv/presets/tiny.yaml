@@ -1,18 +1,19 @@
-# For tests: 3 classes, 32 px, a few poses and steps. Numbers from it mean nothing.
+# For tests: 3 classes, 48 px, a few poses and steps. Numbers from it mean nothing, but its
+# classifier's outputs depend on the view (at 32 px and 20 poses they did not), so policies differ.
 name: tiny
 scene:
   objects:
     count: 3
   camera:
-    size_px: 32
+    size_px: 48
 dataset:
-  poses: 20
+  poses: 40
   chunk_size: 16
   workers: 1
 classifier:
-  width: 0.25
-  epochs: 2
-  batch_size: 16
+  width: 0.5
+  epochs: 6
+  batch_size: 8
   bf16: false
 env:
   steps_per_episode: 5
@@ -31,4 +32,4 @@ eval:
   steps: 3
   greedy_candidates: 2
 reproduce:
-  agents: [agent4]
+  agents: [agent4, agent4-deployable]

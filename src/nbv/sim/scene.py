@@ -34,6 +34,13 @@ class View(NamedTuple):
     )
 
 
+class SceneState(NamedTuple):
+    """The part of the simulator a move changes."""
+
+    joints: np.ndarray | None  # the arm's joint angles (None: objects mode)
+    object_pose: np.ndarray  # (7,)
+
+
 def _flat_shaded(mesh: TriangleMesh) -> tuple[list[list[float]], list[int], list[list[float]]]:
     """Per-triangle vertices with face normals (box faces stay flat under TinyRenderer)."""
     tri = mesh.vertices[mesh.faces]  # (F, 3, 3)
@@ -160,6 +167,17 @@ class Scene:
             result = self.arm.move_to(target, warm_start=warm_start, restarts=restarts)
         self._place_object(result.achieved)
         return result
+
+    def state(self) -> SceneState:
+        """What a move changes (the arm's joints, the object's pose), to put back with :meth:`restore`."""
+        joints = None if self.arm is None else self.arm.joint_positions()
+        return SceneState(joints, self.object_pose.copy())
+
+    def restore(self, state: SceneState) -> None:
+        """Put the arm and the object back as :meth:`state` found them."""
+        if self.arm is not None and state.joints is not None:
+            self.arm.set_joint_positions(state.joints)
+        self._place_object(state.object_pose)
 
     def reset_arm(self) -> None:
         if self.arm is not None:

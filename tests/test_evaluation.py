@@ -1,0 +1,171 @@
+"""Rollouts in robot mode with a stand-in classifier whose probabilities depend on the view, so
+refusals occur and policies differ: look-ahead that leaves the simulator as it was and executes
+what it scored, new views, work counters, what each policy knows."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from nbv.config import load_config
+from nbv.env import NextBestViewEnv
+from nbv.evaluate.metrics import evaluate_episodes, to_episodes
+from nbv.evaluate.rollout import rollout
+from nbv.policies import BASELINES, knowledge
+
+
+@pytest.fixture
+def robot_env(fake_classifier):
+    env = NextBestViewEnv(
+        load_config("tiny", ["scene.mode=robot", "env.steps_per_episode=4"]),
+        classifier=fake_classifier,
+    )
+    yield env
+    env.close()
+
+
+def _starts(env: NextBestViewEnv, per_object: int = 2) -> dict[str, np.ndarray]:
+    env.reset(seed=3)
+    objects, poses = [], []
+    for k in range(env.n_classes):
+        env.scene.set_object(k)
+        for _ in range(per_object):
+            objects.append(k)
+            poses.append(env.start_pose())
+    return {"object": np.array(objects), "pose": np.array(poses)}
+
+
+def _table(rows: list[dict]) -> dict[str, np.ndarray]:
+    return {k: np.array([r[k] for r in rows]) for k in rows[0]}
+
+
+def test_look_ahead_leaves_the_simulator_as_it_was(robot_env):
+    env = robot_env
+    env.reset(seed=0)
+    before = (env.scene.state(), env.scene.render())
+    rng = np.random.default_rng(1)
+    seen = [env.look_ahead(rng.uniform(-1, 1, 7)) for _ in range(6)]
+    assert any(s.reachable for s in seen) and any(not s.reachable for s in seen)
+    after = (env.scene.state(), env.scene.render())
+    np.testing.assert_array_equal(before[0].joints, after[0].joints)
+    np.testing.assert_array_equal(before[0].object_pose, after[0].object_pose)
+    np.testing.assert_array_equal(before[1], after[1])
+    with pytest.raises(RuntimeError):
+        env.begin_step(np.zeros(7))
+        env.look_ahead(np.zeros(7))  # a step half done
+
+
+def test_a_step_after_look_ahead_executes_the_scored_solution(robot_env, fake_classifier):
+    env = robot_env
+    env.reset(seed=0)
+    rng = np.random.default_rng(2)
+    tried = 0
+    while tried < 3:
+        action = rng.uniform(-1, 1, 7).astype(np.float32)
+        seen = env.look_ahead(action)
+        if not seen.reachable:
+            continue
+        env.look_ahead(rng.uniform(-1, 1, 7))  # another candidate in between
+        _, _, _, _, info = env.step(action)
+        tried += 1
+        assert info["reachable"] and info["new_view"] == seen.in_view
+        np.testing.assert_allclose(info["achieved_pose"], seen.achieved_pose, atol=1e-12)
+        np.testing.assert_allclose(info["probabilities"], seen.probabilities, atol=1e-6)
+        # and what the env shows is what the simulator now holds
+        np.testing.assert_array_equal(env.render(), env.scene.render())
+
+
+@pytest.mark.parametrize("name", ["greedy", "oracle"])
+def test_look_ahead_baselines_execute_what_they_scored(robot_env, name):
+    env = robot_env
+    policy = BASELINES[name](env, seed=0, candidates=4, steps=4)
+    starts = _starts(env, 1)
+    scored = []
+    predict = policy.predict
+
+    def spy(obs, deterministic=True):
+        out = predict(obs, deterministic)
+        scored.append(policy.scored)
+        return out
+
+    policy.predict = spy  # type: ignore[method-assign]
+    rows = rollout(policy, env, starts, 4, name)
+    executed = [r for r in rows if r["step"] > 0]
+    assert len(executed) == len(scored) == 3 * 4
+    checked = 0
+    for row, score in zip(executed, scored, strict=True):
+        if score == -np.inf:  # no candidate qualified: the first one was taken unscored
+            continue
+        checked += 1
+        probs = np.array([row[f"p{k}"] for k in range(env.n_classes)])
+        value = row["max_prob"] if name == "greedy" else row["c_diff"]
+        assert value == pytest.approx(score, abs=1e-6)
+        assert row["reachable"] and row["in_view"] and row["new_view"]
+        assert probs.max() == pytest.approx(row["max_prob"])
+    assert checked >= 6
+    # renders: the start view and every reachable candidate; the executed view is the
+    # candidate's (no new render), classified again
+    ep = to_episodes(_table(rows))
+    assert np.all(ep.renders >= 1 + ep.new_view[:, 1:].sum(axis=1))
+    assert np.all(ep.classifier_calls > ep.renders)
+
+
+def test_refused_steps_are_no_new_views_and_policies_differ(robot_env):
+    env = robot_env
+    starts = _starts(env, 2)
+    metrics = {}
+    for name in ("start_only", "random", "sweep"):
+        rows = rollout(BASELINES[name](env, seed=0, steps=4), env, starts, 4, name)
+        ep = to_episodes(_table(rows))
+        metrics[name] = evaluate_episodes(ep, env.n_classes)
+        for prev, row in zip(rows, rows[1:], strict=False):
+            if row["step"] == 0:
+                assert row["new_view"] and row["renders"] == 1
+                continue
+            if not row["reachable"]:  # refused: the old view and its probabilities
+                assert not row["new_view"]
+                assert row["renders"] == prev["renders"]
+                assert [row[f"p{k}"] for k in range(3)] == [prev[f"p{k}"] for k in range(3)]
+            else:
+                assert row["renders"] == prev["renders"] + 1
+                assert row["new_view"] == row["in_view"]
+    assert metrics["start_only"]["refused_actions"] == 0.0
+    assert metrics["start_only"]["new_views_per_episode"] == 5.0  # the same pose, re-rendered
+    assert metrics["random"]["refused_actions"] > 0.2  # much of the box is out of reach
+    assert metrics["random"]["new_views_per_episode"] < 5.0
+    cdiffs = {n: m["c_diff"]["mean"]["best"] for n, m in metrics.items()}
+    assert len(set(cdiffs.values())) == 3  # the policies see different views
+
+
+@pytest.mark.parametrize("sampler", ["uniform", "paper"])
+def test_random_baseline_draws_poses_with_the_scene_sampler(fake_classifier, sampler):
+    from nbv.geometry import sample_poses
+
+    cfg = load_config("tiny", ["scene.mode=objects", f"scene.rotation_sampler={sampler}"])
+    env = NextBestViewEnv(cfg, classifier=fake_classifier)
+    try:
+        policy = BASELINES["random"](env, seed=5)
+        actions = np.array([policy.next_action() for _ in range(4000)])
+        poses = np.array([env.action_to_pose(a.astype(np.float64)) for a in actions])
+        assert np.all(poses[:, :3] >= env.scene.box_lo_m - 1e-6)
+        assert np.all(poses[:, :3] <= env.scene.box_hi_m + 1e-6)
+        # the largest |component| of a uniform rotation's quaternion averages 0.779; the paper
+        # sampler's normalised U(-1, 1)^4 gives 0.726 (100k samples each; s.e. here 0.0016)
+        top = np.abs(poses[:, 3:]).max(axis=1).mean()
+        assert top == pytest.approx({"uniform": 0.779, "paper": 0.726}[sampler], abs=0.008)
+        expected = sample_poses(
+            np.random.default_rng(5), 1, env.scene.box_lo_m, env.scene.box_hi_m, sampler
+        )[0]
+        np.testing.assert_allclose(poses[0], expected, atol=1e-6)
+    finally:
+        env.close()
+
+
+def test_what_each_policy_knows():
+    assert knowledge("agent", "paper").label_in_observation
+    assert not knowledge("agent", "paper").deployable
+    assert not knowledge("agent", "paper_code").deployable
+    assert knowledge("agent", "deployable").deployable
+    assert knowledge("oracle").label_in_choice and knowledge("oracle").simulator_look_ahead
+    assert knowledge("greedy").simulator_look_ahead and not knowledge("greedy").deployable
+    assert all(knowledge(n).deployable for n in ("start_only", "random", "sweep"))
