@@ -159,3 +159,16 @@ def test_deployable_agent_variants():
     assert (name, cfg.env.observation, cfg.agent.init_from) == ("agent4", "paper", "")
     with pytest.raises(ConfigError, match="--agent"):
         agent_config(base, "agent7")
+
+
+def test_reproduce_agent_names_follow_the_folder_naming_rule():
+    from nbv.study import agent_config
+
+    # agent4-paper is the folder agent4 (paper is the run's observation)
+    cfg = load_config("tiny", ["reproduce.agents=[agent4-paper, agent5-paper]"])
+    assert cfg.reproduce.agents == ("agent4-paper", "agent5-paper")
+    assert agent_config(cfg, "agent5-paper")[0] == "agent5"
+    name, acfg = agent_config(cfg, "agent5-deployable")
+    assert name == "agent5-deployable" and acfg.agent.init_from == "agent4-deployable"
+    with pytest.raises(ConfigError, match="must come before it"):
+        load_config("tiny", ["reproduce.agents=[agent5-deployable, agent4-deployable]"])

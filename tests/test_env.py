@@ -79,8 +79,8 @@ def test_info_and_episode_structure(fake_classifier):
         assert not term
         assert set(info["reward_terms"]) == {"cdiff", "out_of_view", "unreachable"}
     assert truncs == [False, False, True]
-    # released code: 0 on the first step, unless the object is out of view (-10); later steps
-    # 10 * C_diff of the new view
+    # ours (docs/ENV.md): the C_diff term is 0 on the first step as in the released code, but
+    # the out-of-view penalty (-10) still applies to it; later steps 10 * C_diff of the view
     assert rewards[0] == (0.0 if infos[0]["in_view"] else -10.0)
     assert infos[0]["reward_terms"]["cdiff"] == 0.0
     for r, info in zip(rewards[1:], infos[1:], strict=True):

@@ -50,6 +50,22 @@ def test_look_ahead_leaves_the_simulator_as_it_was(robot_env):
     np.testing.assert_array_equal(before[0].joints, after[0].joints)
     np.testing.assert_array_equal(before[0].object_pose, after[0].object_pose)
     np.testing.assert_array_equal(before[1], after[1])
+    # a classifier that fails mid-look-ahead: the simulator is still put back
+    good = env.classifier
+
+    class Failing:
+        def predict_proba(self, images):  # type: ignore[no-untyped-def]
+            raise RuntimeError("classifier failed")
+
+    reachable = next(
+        a for a in (rng.uniform(-1, 1, 7) for _ in range(100)) if env.look_ahead(a).reachable
+    )
+    env.classifier = Failing()
+    with pytest.raises(RuntimeError, match="classifier failed"):
+        env.look_ahead(reachable)  # it moved the arm, then the forward failed
+    env.classifier = good
+    np.testing.assert_array_equal(before[0].joints, env.scene.state().joints)
+    np.testing.assert_array_equal(before[1], env.scene.render())
     with pytest.raises(RuntimeError):
         env.begin_step(np.zeros(7))
         env.look_ahead(np.zeros(7))  # a step half done
@@ -66,8 +82,11 @@ def test_a_step_after_look_ahead_executes_the_scored_solution(robot_env, fake_cl
         if not seen.reachable:
             continue
         env.look_ahead(rng.uniform(-1, 1, 7))  # another candidate in between
+        renders, calls = env._renders, env._calls
         _, _, _, _, info = env.step(action)
         tried += 1
+        # executed, not redone: no new render, no new forward
+        assert (info["renders"], info["classifier_calls"]) == (renders, calls)
         assert info["reachable"] and info["new_view"] == seen.in_view
         np.testing.assert_allclose(info["achieved_pose"], seen.achieved_pose, atol=1e-12)
         np.testing.assert_allclose(info["probabilities"], seen.probabilities, atol=1e-6)
@@ -89,6 +108,15 @@ def test_look_ahead_baselines_execute_what_they_scored(robot_env, name):
         return out
 
     policy.predict = spy  # type: ignore[method-assign]
+    previews = []
+    look_ahead = env.look_ahead
+
+    def count(action):  # type: ignore[no-untyped-def]
+        seen = look_ahead(action)
+        previews.append(seen.reachable)
+        return seen
+
+    env.look_ahead = count  # type: ignore[method-assign]
     rows = rollout(policy, env, starts, 4, name)
     executed = [r for r in rows if r["step"] > 0]
     assert len(executed) == len(scored) == 3 * 4
@@ -103,11 +131,12 @@ def test_look_ahead_baselines_execute_what_they_scored(robot_env, name):
         assert row["reachable"] and row["in_view"] and row["new_view"]
         assert probs.max() == pytest.approx(row["max_prob"])
     assert checked >= 6
-    # renders: the start view and every reachable candidate; the executed view is the
-    # candidate's (no new render), classified again
+    # renders: the start view and every reachable candidate, each classified once; the
+    # executed view is the candidate's (no new render, no new forward)
     ep = to_episodes(_table(rows))
-    assert np.all(ep.renders >= 1 + ep.new_view[:, 1:].sum(axis=1))
-    assert np.all(ep.classifier_calls > ep.renders)
+    assert len(previews) == 3 * 4 * 4
+    assert int(ep.renders.sum()) == 3 + sum(previews)
+    np.testing.assert_array_equal(ep.classifier_calls, ep.renders)
 
 
 def test_refused_steps_are_no_new_views_and_policies_differ(robot_env):
@@ -128,9 +157,12 @@ def test_refused_steps_are_no_new_views_and_policies_differ(robot_env):
                 assert [row[f"p{k}"] for k in range(3)] == [prev[f"p{k}"] for k in range(3)]
             else:
                 assert row["renders"] == prev["renders"] + 1
-                assert row["new_view"] == row["in_view"]
+                if row["new_view"]:
+                    assert row["in_view"]
     assert metrics["start_only"]["refused_actions"] == 0.0
-    assert metrics["start_only"]["new_views_per_episode"] == 5.0  # the same pose, re-rendered
+    # the start pose again and again: re-rendered, but the same view, fused once
+    assert metrics["start_only"]["new_views_per_episode"] == 1.0
+    assert metrics["start_only"]["renders_per_episode"] == 5.0
     assert metrics["random"]["refused_actions"] > 0.2  # much of the box is out of reach
     assert metrics["random"]["new_views_per_episode"] < 5.0
     cdiffs = {n: m["c_diff"]["mean"]["best"] for n, m in metrics.items()}

@@ -20,6 +20,7 @@ from nbv.evaluate.metrics import (
     bootstrap_ci,
     decide,
     evaluate_episodes,
+    paired_difference,
     paper_table,
     to_episodes,
 )
@@ -176,7 +177,12 @@ def test_early_terminated_episode_is_padded_without_new_views():
     ep = to_episodes({k: np.array([r[k] for r in rows]) for k in rows[0]})
     assert ep.new_view[0].tolist() == [True, True, False, False]
     assert ep.reachable[0].tolist() == [True, True, True, True]
+    assert ep.present[0].tolist() == [True, True, False, False]
     assert ep.c_diff[0].tolist() == pytest.approx([0.1, -0.15, -0.15, -0.15])
+    # the rates are over the actions taken: C 1 action, B 3 (one of them cut off)
+    m = evaluate_episodes(ep, 3)
+    assert m["out_of_view_actions"] == pytest.approx(1 / 4)
+    assert m["refused_actions"] == 0.0
 
 
 def test_bootstrap_interval_by_hand():
@@ -187,3 +193,17 @@ def test_bootstrap_interval_by_hand():
     lo, hi = bootstrap_ci(np.array([0, 0, 1, 1]), resamples=20000, level=0.5)
     assert (lo, hi) == (0.25, 0.75)
     assert bootstrap_ci(np.array([0, 1, 1]), seed=3) == bootstrap_ci(np.array([0, 1, 1]), seed=3)
+
+
+def test_paired_difference_by_hand():
+    a = np.array([1, 1, 0, 1])
+    b = np.array([1, 0, 0, 1])
+    d = paired_difference(a, b, resamples=20000)
+    # differences 0, 1, 0, 0: the mean is 1/4; resampled, the count of 1s is Binomial(4, 1/4),
+    # P(0) = 81/256 = .32 > .025, so the interval starts at 0; P(<= 2) = .95, P(<= 3) = .996
+    assert d["difference"] == 0.25
+    assert d["ci95"] == [0.0, 0.75]
+    same = paired_difference(a, a)
+    assert same == {"difference": 0.0, "ci95": [0.0, 0.0]}
+    with pytest.raises(ValueError):
+        paired_difference(a, b[:3])

@@ -172,6 +172,8 @@ def test_agent_evaluation_and_report(tiny_run: Path, capsys):
     # the numbers in the tables are the ones evaluated
     h = summary["policies"]["agent"]
     assert f"| objects | agent4-deployable (learned) | {100 * h['accuracy_fused']:.1f}" in md
+    d = summary["agent_minus_policy_fused"]["random"]
+    assert f"| {100 * d['difference']:+.1f} [{100 * d['ci95'][0]:+.1f}," in md
     assert "paper, agent 5" not in md  # the paper's row belongs beside agent 5 only
     page = (tiny_run / "report.html").read_text()
     assert "data:image/png;base64," in page and "<table>" in page
@@ -196,14 +198,19 @@ def test_report_puts_the_papers_row_beside_agent5_only(tiny_run: Path, tmp_path:
     if not (src / "summary.json").exists():
         pytest.skip("needs the evaluation of test_agent_evaluation_and_report")
     run = tmp_path / "r"
-    for name, mode in (("agent4", "objects"), ("agent5", "robot")):
+    for name, mode, obs in (
+        ("agent4", "objects", "paper"),
+        ("agent5", "robot", "paper"),
+        ("agent5-deployable", "robot", "deployable"),
+    ):
         shutil.copytree(src, run / "eval" / name)
         summary = json.loads((src / "summary.json").read_text())
-        summary.update(agent=name, mode=mode)
+        summary.update(agent=name, mode=mode, observation=obs)
         (run / "eval" / name / "summary.json").write_text(json.dumps(summary))
     md = build_markdown(run)
-    agent4, agent5 = md.split("### agent5")
-    assert "paper, agent 5" not in agent4
+    agent4, rest = md.split("### agent5 (")
+    agent5, deployable = rest.split("### agent5-deployable (")
+    assert "paper, agent 5" not in agent4 and "paper, agent 5" not in deployable
     assert agent5.count("paper, agent 5, true-class confidence | 0.53 | 0.64 (+0.11)") == 1
 
 

@@ -560,7 +560,7 @@ def validate(cfg: ExperimentConfig) -> None:
         raise ConfigError(
             f"classifier.device: invalid value {dev!r} (allowed: auto | cpu | cuda | cuda:N)"
         )
-    _check_reproduce_agents(cfg.reproduce.agents)
+    _check_reproduce_agents(cfg.reproduce.agents, cfg.env.observation)
     if cfg.agent.device not in ("auto", "cpu", "cuda"):
         raise ConfigError(
             f"agent.device: invalid value {cfg.agent.device!r} (allowed: auto | cpu | cuda)"
@@ -571,21 +571,28 @@ AGENT_PRESETS = ("agent1", "agent2", "agent3", "agent4", "agent5")
 OBSERVATIONS = ("paper", "paper_code", "deployable")
 
 
-def _check_reproduce_agents(agents: tuple[str, ...]) -> None:
+def agent_folder_name(base: str, observation: str, run_observation: str) -> str:
+    """The one naming rule of agents: ``agent4`` with the run's observation, ``agent4-deployable``
+    (``<preset>-<observation>``) with another."""
+    return base if not observation or observation == run_observation else f"{base}-{observation}"
+
+
+def _check_reproduce_agents(agents: tuple[str, ...], run_observation: str) -> None:
     """Agent names (``agent4``, ``agent5-deployable``) and their order: an agent that starts from
     another (agent5 from agent4) must come after it."""
     allowed = "agent1..agent5, optionally -paper, -paper_code or -deployable"
-    for i, name in enumerate(agents):
+    done: list[str] = []
+    for name in agents:
         base, _, obs = name.partition("-")
         if base not in AGENT_PRESETS or (obs and obs not in OBSERVATIONS):
             raise ConfigError(f"reproduce.agents: invalid value {name!r} (allowed: {allowed})")
         init = load_raw(base).get("agent", {}).get("init_from", "")
-        if init:
-            init_name = f"{init}-{obs}" if obs and obs != "paper" else init
-            if init_name not in agents[:i]:
-                raise ConfigError(
-                    f"reproduce.agents: {name!r} starts from {init_name!r}, which must come before it"
-                )
+        init_name = agent_folder_name(init, obs, run_observation)
+        if init and init_name not in done:
+            raise ConfigError(
+                f"reproduce.agents: {name!r} starts from {init_name!r}, which must come before it"
+            )
+        done.append(agent_folder_name(base, obs, run_observation))
 
 
 def save_config(cfg: ExperimentConfig, path: Path) -> None:

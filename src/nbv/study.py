@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from nbv.config import ExperimentConfig, with_overrides
+from nbv.config import ExperimentConfig, agent_folder_name, with_overrides
 from nbv.errors import ConfigError, DataError
 from nbv.io import atomic_write_csv, atomic_write_json, atomic_write_text
 
@@ -204,13 +204,13 @@ def agent_config(
     check_agent_name(base)
     observation = observation or suffix or None
     acfg = overlay(cfg, base)
-    name = base
-    if observation and observation != acfg.env.observation:
+    name = agent_folder_name(base, observation or "", acfg.env.observation)
+    if name != base:
         changes = [f"env.observation={observation}"]
         if acfg.agent.init_from:  # agent5 starts from agent4 with the same observation
-            changes.append(f"agent.init_from={acfg.agent.init_from}-{observation}")
+            init = agent_folder_name(acfg.agent.init_from, observation or "", acfg.env.observation)
+            changes.append(f"agent.init_from={init}")
         acfg = with_overrides(acfg, *changes)
-        name = f"{base}-{observation}"
     return name, acfg
 
 
@@ -340,6 +340,16 @@ def evaluate_agent(cfg: ExperimentConfig, run: Path, agent: str) -> dict[str, An
             f"{name}: best-pose outputs",
             cfg.seed,
         )
+    paired = {}
+    if "agent" in results:  # the agent against each baseline, episode by episode
+        from nbv.evaluate.metrics import paired_difference
+
+        agent_correct = results["agent"]["correct_fused"]
+        paired = {
+            p: paired_difference(agent_correct, m["correct_fused"])
+            for p, m in results.items()
+            if p != "agent" and m["episode_object"] == results["agent"]["episode_object"]
+        }
     summary = {
         "agent": name,
         "preset": cfg.name,
@@ -350,6 +360,7 @@ def evaluate_agent(cfg: ExperimentConfig, run: Path, agent: str) -> dict[str, An
         "steps": e.steps,
         "greedy_candidates": e.greedy_candidates,
         "policies": {p: _headline(m) for p, m in results.items()},
+        "agent_minus_policy_fused": paired,
     }
     atomic_write_json(out / "summary.json", summary)
     record_time(run, f"eval_{name}", time.perf_counter() - t0)

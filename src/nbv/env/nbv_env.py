@@ -13,7 +13,7 @@ from gymnasium import spaces
 from nbv.classifier.metrics import confidence_difference, fuse_probabilities
 from nbv.config import ExperimentConfig, load_config
 from nbv.errors import ConfigError, DataError
-from nbv.geometry import normalize_quat, quat_multiply, rotvec_to_quat
+from nbv.geometry import normalize_quat, quat_angle_deg, quat_multiply, rotvec_to_quat
 from nbv.sim.scene import PoseResult, Scene, SceneState, View
 
 
@@ -84,7 +84,8 @@ class NextBestViewEnv(gym.Env):
     ## Info
     Per step: the probabilities of the current view (and fused), the label-based C_diff and
     true-class confidence, the commanded and achieved pose, ``reachable`` (False: refused, the
-    view is unchanged), ``in_view``, ``new_view`` (this step brought a new view that was fused),
+    view is unchanged), ``in_view``, ``new_view`` (this step brought a new view that was fused:
+    reached, in view, and not from the pose of a view fused before),
     and the episode's ``renders`` and ``classifier_calls`` so far (:meth:`look_ahead` included).
 
     ## Starting State
@@ -147,9 +148,14 @@ class NextBestViewEnv(gym.Env):
         self._needs_probs = False  # begin_step returned a view to classify
         self._clipped = 0
         self._new_view = False  # the last classified image was a new view (fused)
+        self._fused_poses: list[np.ndarray] = []  # where the fused views were seen from
+        self._reused = False  # this step executes a look-ahead: its probabilities are known
+        self._preview_probs: np.ndarray | None = None
         self._renders = 0  # this episode's renders and classifications (look-ahead included)
         self._calls = 0
-        self._previews: dict[bytes, tuple[PoseResult, View | None, SceneState]] = {}
+        self._previews: dict[
+            bytes, tuple[PoseResult, View | None, SceneState, np.ndarray | None]
+        ] = {}
 
     # ------------------------------------------------------------------ action -> pose
     def action_to_pose(self, action: np.ndarray) -> np.ndarray:
@@ -187,8 +193,9 @@ class NextBestViewEnv(gym.Env):
         )
 
     def _observe(self, result: PoseResult) -> View:
-        self._renders += 1
-        return self.scene.observe(result, visibility=self.cfg.env.visible_fraction)
+        visibility = self.cfg.env.visible_fraction
+        self._renders += 2 if visibility and self.scene.arm is not None else 1  # + object alone
+        return self.scene.observe(result, visibility=visibility)
 
     def look_ahead(self, action: Any) -> Preview:
         """What ``step(action)`` would see now, without taking the step.
@@ -196,7 +203,9 @@ class NextBestViewEnv(gym.Env):
         The same move as a step (refusal, ``env.step_ik_restarts``, warm start from the current
         joints), rendered and classified; then the arm and the object are put back exactly as
         they were. A ``step`` with the same action right after executes the previewed solution
-        (its joints and its view), not a new IK solve. The renders and classifications count in
+        (its joints, its view and its probabilities), not a new IK solve or forward (with the
+        two-phase API the caller classifies that view again; it is not counted). The renders and
+        classifications count in
         ``info["renders"]`` and ``info["classifier_calls"]``. Used by the look-ahead baselines;
         it needs the simulator, which a deployed system does not have.
         """
@@ -216,7 +225,7 @@ class NextBestViewEnv(gym.Env):
             after = self.scene.state()
         finally:
             self.scene.restore(before)
-        self._previews[a.tobytes()] = (result, view, after)
+        self._previews[a.tobytes()] = (result, view, after, probs)
         return Preview(
             result.reachable, bool(view is not None and view.in_view), probs, result.achieved.copy()
         )
@@ -225,19 +234,34 @@ class NextBestViewEnv(gym.Env):
         """Take the classifier's probabilities for the view just rendered (None: no new image).
 
         Only new views are fused: the start view, and a step's view when the arm reached the
-        pose and the object is fully in view (a refused step keeps the old view; a cut-off view
-        is classified for the reward but not fused)."""
+        pose, the object is fully in view and no fused view was seen from that pose (a refused
+        step keeps the old view; a cut-off view is classified, but not fused; the same pose
+        again is the same view)."""
         assert self._view is not None
         if probs is None:
             self._new_view = False
             return
-        self._calls += 1
+        self._calls += 0 if self._reused else 1
         self._probs = np.asarray(probs, dtype=np.float64).reshape(self.n_classes)
-        self._new_view = self._steps == 0 or self._view.in_view
+        pose = self._view.pose.achieved
         if self._steps == 0:
-            self._fused = self._probs.copy()
-        elif self._new_view:
-            self._fused = fuse_probabilities([self._fused, self._probs])
+            self._new_view = True
+            self._fused, self._fused_poses = self._probs.copy(), [pose]
+        else:
+            self._new_view = self._view.in_view and not self._seen_from(pose)
+            if self._new_view:
+                self._fused = fuse_probabilities([self._fused, self._probs])
+                self._fused_poses.append(pose)
+
+    def _seen_from(self, pose: np.ndarray) -> bool:
+        """Whether a fused view was seen from (nearly) this pose: twice the IK tolerances, so the
+        same pose commanded again is the same view, not a new one."""
+        arm = self.cfg.scene.arm
+        return any(
+            np.linalg.norm(p[:3] - pose[:3]) <= 2 * arm.position_tolerance_m
+            and quat_angle_deg(p[3:], pose[3:]) <= 2 * arm.orientation_tolerance_deg
+            for p in self._fused_poses
+        )
 
     def _classify(self, image: np.ndarray | None) -> np.ndarray | None:
         return None if image is None else self.classifier.predict_proba(image[None])[0]
@@ -327,6 +351,8 @@ class NextBestViewEnv(gym.Env):
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         image = self.begin_step(action)
+        if self._preview_probs is not None:  # a look-ahead classified this very view already
+            return self.end_step(self._preview_probs)
         return self.end_step(self._classify(image))
 
     # Two-phase reset and step, for a vector env that classifies the views of all its
@@ -345,6 +371,7 @@ class NextBestViewEnv(gym.Env):
         self.scene.set_object(self._object)
         self._steps = 0
         self._renders = self._calls = 0
+        self._reused, self._preview_probs = False, None
         self._previews.clear()
         if "pose" in options:
             pose = np.asarray(options["pose"], dtype=np.float64)
@@ -374,11 +401,13 @@ class NextBestViewEnv(gym.Env):
         self._clipped = clipped
         previewed = self._previews.pop(a.tobytes(), None)
         self._previews.clear()  # the arm moves: every other preview is stale
+        self._reused = previewed is not None
         if previewed is None:
             result = self._move(self.action_to_pose(a))
             view = self._observe(result) if result.reachable else None
+            self._preview_probs = None
         else:
-            result, view, state = previewed
+            result, view, state, self._preview_probs = previewed
             if view is not None:
                 self.scene.restore(state)
         assert self._view is not None

@@ -33,6 +33,7 @@ class Episodes(NamedTuple):
     in_view: np.ndarray  # (E, T+1) bool
     renders: np.ndarray  # (E,) renders in the episode (look-ahead included)
     classifier_calls: np.ndarray  # (E,) images classified in the episode (look-ahead included)
+    present: np.ndarray  # (E, T+1) bool: False for the padding of an episode that ended early
 
 
 _STEP_COLUMNS = ("c_diff", "conf_true", "max_prob", "pred", "new_view", "reachable", "in_view")
@@ -82,14 +83,16 @@ def to_episodes(table: dict[str, np.ndarray]) -> Episodes:
         out["in_view"].astype(bool),
         counters["renders"],
         counters["classifier_calls"],
+        present,
     )
 
 
 def best_step(ep: Episodes, k: int | None = None) -> np.ndarray:
     """The paper's best pose, chosen with the label: per episode the action t in 1..k (default
     all) after which C_diff was largest (the first such on ties). The start pose is not a
-    candidate, so the best change can be negative. A refused action leaves the previous view,
-    which is then the view after that action."""
+    candidate, so the best change can be negative. As in the paper, every view after an action
+    is a candidate, a view cut by the image border too; a refused action leaves the previous
+    view, which is then the view after that action."""
     k = ep.c_diff.shape[1] - 1 if k is None else k
     if k < 1:
         raise ValueError("the best pose needs at least one action")
@@ -187,13 +190,14 @@ def evaluate_episodes(ep: Episodes, n_classes: int) -> dict[str, Any]:
     """Everything metrics.json holds for one policy."""
     T = ep.c_diff.shape[1] - 1
     best_pred = decide(ep, T, "oracle_best")
-    actions = ep.reachable[:, 1:]
+    taken = ep.present[:, 1:]  # actions actually taken (not the padding of an early end)
+    reached = ep.reachable[:, 1:]
     return {
         "episodes": int(len(ep.true)),
         "steps": T,
         "new_views_per_episode": float(ep.new_view.sum(axis=1).mean()),
-        "refused_actions": float(np.mean(~actions)),
-        "out_of_view_actions": float(np.mean(actions & ~ep.in_view[:, 1:])),
+        "refused_actions": float(np.mean(~reached[taken])),
+        "out_of_view_actions": float(np.mean((reached & ~ep.in_view[:, 1:])[taken])),
         "renders_per_episode": float(ep.renders.mean()),
         "classifier_calls_per_episode": float(ep.classifier_calls.mean()),
         "c_diff": paper_table(ep, "c_diff"),
@@ -203,4 +207,20 @@ def evaluate_episodes(ep: Episodes, n_classes: int) -> dict[str, Any]:
         "accuracy_vs_actions": accuracy_vs_actions(ep),
         "accuracy_vs_actions_ci95": accuracy_ci_vs_actions(ep),
         "confusion_best_pose_oracle": confusion_matrix(ep.true, best_pred, n_classes).tolist(),
+        # per episode (in the order of the start poses): for paired comparisons between policies
+        "episode_object": ep.object.tolist(),
+        "correct_fused": (decide(ep, T, "fused") == ep.true).astype(int).tolist(),
     }
+
+
+def paired_difference(
+    correct_a: np.ndarray, correct_b: np.ndarray, resamples: int = 2000, seed: int = 0
+) -> dict[str, Any]:
+    """Accuracy of A minus accuracy of B on the same episodes (same start poses, same order):
+    the mean difference and its 95 % percentile bootstrap interval, resampling episodes in pairs
+    (the pairing removes the spread of the start poses that both policies share)."""
+    a, b = np.asarray(correct_a, dtype=np.float64), np.asarray(correct_b, dtype=np.float64)
+    if a.shape != b.shape:
+        raise ValueError(f"paired episodes differ in number: {a.shape} vs {b.shape}")
+    lo, hi = bootstrap_ci(a - b, resamples=resamples, seed=seed)
+    return {"difference": float(np.mean(a - b)), "ci95": [lo, hi]}

@@ -72,7 +72,7 @@ def _class_names(run: Path) -> list[str]:
 
 
 def seed_table(runs: list[Path]) -> list[str]:
-    """Label-free accuracy (fused, after all views) per agent and policy across runs that differ
+    """Label-free accuracy (fused, after all actions) per agent and policy across runs that differ
     only in their seed: mean and a 95 % t-interval over the runs."""
     from scipy import stats
 
@@ -83,7 +83,7 @@ def seed_table(runs: list[Path]) -> list[str]:
             for policy, h in s["policies"].items():
                 by_key.setdefault((s["agent"], policy), []).append(h["accuracy_fused"])
     lines = [
-        f"Accuracy % after all views, fused probabilities (label-free), over {len(runs)} runs "
+        f"Accuracy % after all actions, fused probabilities (label-free), over {len(runs)} runs "
         "(seeds): mean [95 % t-interval].",
         "",
         "| agent | policy | runs | mean [95 % CI] |",
@@ -197,18 +197,25 @@ def _knows(h: dict[str, Any]) -> str:
 
 def headline(summaries: list[dict[str, Any]]) -> list[str]:
     """The comparison that matters: each deployable agent against random views and the fixed
-    sweep on the same start poses (label-free decisions)."""
+    sweep on the same start poses (label-free decisions), with the paired difference."""
     rows = []
     for s in summaries:
         if s["observation"] != "deployable":
             continue
+        paired = s.get("agent_minus_policy_fused", {})
         for p in ("agent", "random", "sweep"):
             h = s["policies"].get(p)
             if h is None:
                 continue
             label = f"{s['agent']} (learned)" if p == "agent" else p
+            d = paired.get(p)
+            diff = (
+                f"{100 * d['difference']:+.1f} [{100 * d['ci95'][0]:+.1f}, {100 * d['ci95'][1]:+.1f}]"
+                if d
+                else "-"
+            )
             rows.append(
-                f"| {s['mode']} | {label} | {_pct(h['accuracy_fused'])}{_ci(h)} | "
+                f"| {s['mode']} | {label} | {_pct(h['accuracy_fused'])}{_ci(h)} | {diff} | "
                 f"{_pct(h['accuracy_most_confident'])} | {h['new_views_per_episode']:.1f} | "
                 f"{_pct(h['refused_actions'])} |"
             )
@@ -224,13 +231,14 @@ def headline(summaries: list[dict[str, Any]]) -> list[str]:
         "Accuracy % after all actions with decisions a deployed system can make (no label, no "
         "simulator look-ahead), every policy on the same start poses of its mode.",
         "",
-        "| mode | policy | fused probabilities [95 % CI] | most confident view | new views / episode | refused actions % |",
-        "|---|---|---|---|---|---|",
+        "| mode | policy | fused probabilities [95 % CI] | agent minus this policy, paired [95 % CI] | most confident view | new views / episode | refused actions % |",
+        "|---|---|---|---|---|---|---|",
         *rows,
         "",
         "Brackets: 95 % bootstrap intervals over the start poses (one training seed; `nbv report "
-        "--seeds` gives the spread over training runs). Overlapping intervals mean no detected "
-        "difference.",
+        "--seeds` gives the spread over training runs). The paired column resamples the start "
+        "poses together for the agent and the baseline: an interval that contains 0 means no "
+        "difference was detected; the per-policy intervals cannot show that.",
         "",
     ]
 
@@ -248,8 +256,13 @@ def agent_section(run: Path, s: dict[str, Any]) -> list[str]:
         f"poses per object, {s['steps']} actions)",
         "",
     ]
-    # the paper evaluated agent 5 (robot mode, M_pre(S_robot)) only: its numbers stand beside it
-    paper_agent = agent.partition("-")[0] == "agent5" and s["mode"] == "robot"
+    # the paper evaluated agent 5 (robot mode, M_pre(S_robot), the label in its observation)
+    # only: its numbers stand beside that agent
+    paper_agent = (
+        agent.partition("-")[0] == "agent5"
+        and s["mode"] == "robot"
+        and s["observation"] in ("paper", "paper_code")
+    )
     if m:
         ours, cd = m["conf_true"]["mean"], m["c_diff"]["mean"]
         out += [
@@ -270,7 +283,8 @@ def agent_section(run: Path, s: dict[str, Any]) -> list[str]:
             "",
             "Best pose: the view after one of the actions 1..T with the largest C_diff, chosen "
             "with the true label (the start pose is not a candidate, so a change can be "
-            "negative); steps to best: the mean over objects of the per-object mean action "
+            "negative; as in the paper a view cut by the image border is a candidate too, and "
+            "after a refused action the view is the previous one); steps to best: the mean over objects of the per-object mean action "
             "index of the best pose, as the paper's 4.28 = 77 / 18. "
             + (
                 "" if paper_agent else "The paper reports this table for agent 5 (robot mode) only."
@@ -301,10 +315,10 @@ def agent_section(run: Path, s: dict[str, Any]) -> list[str]:
     out += [
         f"Decisions after all {s['steps']} actions, for every policy on the same start poses, with "
         "what each policy knows and what it cost per episode (renders and classifier calls "
-        "include the look-ahead; the executed view is classified again). Only the fused and "
-        "most-confident columns are decisions a deployed system could make, and only by a "
-        "policy marked deployable. New views: the start view and each action that the arm "
-        "reached with the object fully in view; the label-free decisions use only those.",
+        "include the look-ahead). Only the fused and most-confident columns are decisions a "
+        "deployed system could make, and only by a policy marked deployable. New views: the "
+        "start view and each action that the arm reached with the object fully in view from a "
+        "pose not seen before; the label-free decisions use only those.",
         "",
         "| policy | what it does | what it knows | new views | refused % | renders | classifier calls | fused [95 % CI] | most confident view | start view only | best pose by C_diff (oracle) | mean best C_diff |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
