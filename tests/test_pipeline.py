@@ -73,7 +73,8 @@ def test_agent_evaluation_and_report(tiny_run: Path, capsys):
     with (tiny_run / "agents" / "agent4" / "validation.csv").open() as fh:
         rows = list(csv.DictReader(fh))
     assert [int(r["step"]) for r in rows] == [30, 60]
-    assert (tiny_run / "agents" / "agent4" / "checkpoint" / "replay_buffer.pkl").exists()
+    ckpt = tiny_run / "agents" / "agent4" / "checkpoints" / "step_000000060"
+    assert (ckpt / "replay_buffer.npz").exists() and (ckpt / "model.zip").exists()
     assert (tiny_run / "agents" / "validation.png").exists()
     # validation starts: one list per scene mode, shared by every agent of that mode
     assert (tiny_run / "agents" / "val_starts_objects.npz").exists()

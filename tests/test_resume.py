@@ -113,7 +113,7 @@ def test_killed_agent_training_resumes_and_finishes(reference: Path, tmp_path: P
     for sub in ("images", "classifiers"):
         shutil.copytree(reference / sub, run / sub)
     shutil.copy(reference / "config.yaml", run / "config.yaml")
-    state = run / "agents" / "agent4" / "checkpoint" / "state.json"
+    state = run / "agents" / "agent4" / "checkpoint.json"
     killed = kill_when(["agent", "train", "--agent", "agent4", "--run", str(run)], state.exists)
     assert killed
     run_nbv("agent", "train", "--agent", "agent4", "--run", str(run))

@@ -2,16 +2,17 @@
 that include the replay buffer, and resume.
 
 Layout of one agent: ``agents/<name>/``
-  ``config.yaml`` (the agent's resolved config), ``checkpoint/model.zip`` +
-  ``checkpoint/replay_buffer.pkl`` + ``checkpoint/state.json`` (resume), ``best_model.zip`` (best
-  validation), ``validation.csv``,
+  ``config.yaml`` (the agent's resolved config), ``checkpoints/step_<N>/`` with ``model.zip`` and
+  ``replay_buffer.npz`` (plain arrays: loading it cannot run code), ``checkpoint.json`` (the
+  commit point of a checkpoint: its step, folder, file hashes, validation rows, wall time; written
+  last, so a crash between files leaves the previous complete checkpoint in charge),
+  ``best_model.zip`` (best validation), ``validation.csv``,
   ``training.json`` (steps, wall time, steps/s), ``tensorboard/``; beside the agents,
   ``agents/val_starts_<mode>.npz``: the fixed validation start poses of every agent of that mode.
 """
 
 from __future__ import annotations
 
-import json
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -27,6 +28,8 @@ from nbv.io import (
     atomic_save_with,
     atomic_write_csv,
     atomic_write_json,
+    file_sha256,
+    read_json,
 )
 from nbv.seeding import make_rng
 
@@ -98,8 +101,17 @@ def validation_starts(cfg: ExperimentConfig, n_classes: int, path: Path) -> dict
     every agent of a scene mode, so they are validated (and evaluated) from the same poses. The
     poses depend on the scene and ``cfg.seed`` only, not on the agent."""
     if path.exists():
-        with np.load(path) as z:
-            return {k: z[k] for k in z.files}
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                out = {k: z[k] for k in z.files}
+            if out["object"].shape[0] != out["pose"].shape[0] or out["pose"].shape[1:] != (7,):
+                raise ValueError("object and pose lists disagree")
+            return out
+        except Exception as exc:
+            raise DataError(
+                f"start poses {str(path)!r} are damaged ({type(exc).__name__}); delete the file "
+                "and rerun (the same poses are made again from the seed)"
+            ) from None
     from nbv.env import NextBestViewEnv
 
     class _Uniform:
@@ -155,7 +167,6 @@ def train_agent(
     from nbv.evaluate.plots import validation_curves
 
     out = agent_dir(run, name)
-    ckpt = out / "checkpoint"
     clf = run / "classifiers" / cfg.env.classifier / "best.pt"
     if not clf.exists():
         raise DataError(
@@ -169,6 +180,11 @@ def train_agent(
             raise DataError(
                 f"agent {name!r} starts from agent {cfg.agent.init_from!r}, which is not trained in {str(run)!r}"
             )
+    finished = _finished(out, cfg)
+    if finished is not None:  # nothing to load (no pickle of SB3's is read for a done agent)
+        log(f"[{name}] already trained ({finished['steps']} steps)")
+        return finished
+    state = read_checkpoint(out)  # checked before any env or file is made
     out.mkdir(parents=True, exist_ok=True)  # after the checks: a refused call writes nothing
     save_config(cfg, out / "config.yaml")
     a = cfg.agent
@@ -178,9 +194,7 @@ def train_agent(
     n_classes = val_env.n_classes
     # one list per scene mode: every agent of the mode is validated from the same starts
     starts = validation_starts(cfg, n_classes, run / "agents" / f"val_starts_{cfg.scene.mode}.npz")
-    state_path = ckpt / "state.json"
-    state: dict[str, Any] = json.loads(state_path.read_text()) if state_path.exists() else {}
-    rows: list[dict[str, Any]] = state.get("validation", [])
+    rows: list[dict[str, Any]] = state["validation"] if state else []
     kwargs: dict[str, Any] = dict(
         learning_rate=a.lr,
         buffer_size=a.buffer_size,
@@ -199,20 +213,21 @@ def train_agent(
         seed=cfg.seed,
         verbose=0,
     )
-    if (ckpt / "model.zip").exists():
+    if state:
+        folder = out / state["folder"]
         try:
             model = SAC.load(
-                ckpt / "model.zip",
+                folder / "model.zip",
                 env=vec,
                 device=a.device,
                 tensorboard_log=str(out / "tensorboard"),
             )
-            model.load_replay_buffer(ckpt / "replay_buffer.pkl")
         except Exception as exc:
             raise DataError(
-                f"agent checkpoint {str(ckpt)!r} is truncated or corrupted ({type(exc).__name__}); "
-                "delete that folder to restart this agent"
+                f"agent checkpoint {str(folder / 'model.zip')!r} cannot be loaded ({type(exc).__name__}); "
+                f"delete {str(out / 'checkpoint.json')!r} to restart this agent"
             ) from None
+        load_replay_buffer(model.replay_buffer, folder / "replay_buffer.npz")
         log(f"[{name}] resuming at step {model.num_timesteps}")
     else:
         model = SAC("MlpPolicy", vec, **kwargs)
@@ -222,16 +237,10 @@ def train_agent(
     best = max((r["mean_cdiff"] for r in rows), default=-np.inf)
     t_start = time.perf_counter()
     steps_at_start = model.num_timesteps
-    seconds_before = float(state.get("seconds", 0.0))
+    seconds_before = float(state["seconds"]) if state else 0.0
 
     def save_checkpoint() -> None:
-        atomic_save_with(ckpt / "model.zip", lambda p: model.save(p))
-        atomic_save_with(ckpt / "replay_buffer.pkl", lambda p: model.save_replay_buffer(p))
-        seconds = seconds_before + time.perf_counter() - t_start
-        atomic_write_json(
-            state_path,
-            {"num_timesteps": model.num_timesteps, "validation": rows, "seconds": seconds},
-        )
+        write_checkpoint(out, model, rows, seconds_before + time.perf_counter() - t_start)
 
     def validate() -> None:
         nonlocal best
@@ -243,7 +252,8 @@ def train_agent(
                 **{f"cdiff_{k}": float(v) for k, v in enumerate(per_object)},
             }
         )
-        model.logger.record("validation/mean_cdiff", mean)
+        if getattr(model, "_logger", None) is not None:  # no logger before learn() (resumed, done)
+            model.logger.record("validation/mean_cdiff", mean)
         atomic_write_csv(out / "validation.csv", rows)
         if mean > best:
             best = mean
@@ -318,6 +328,106 @@ def train_agent(
     atomic_write_json(out / "training.json", summary)
     validation_curves(run)
     return summary
+
+
+def _finished(out: Path, cfg: ExperimentConfig) -> dict[str, Any] | None:
+    """The training summary of an agent that has reached ``agent.total_steps`` (else None)."""
+    path = out / "training.json"
+    if not path.exists() or not (out / "best_model.zip").exists():
+        return None
+    summary = read_json(path, "agent training summary")
+    if not isinstance(summary, dict) or not isinstance(summary.get("steps"), int):
+        raise DataError(f"agent training summary {str(path)!r} is damaged; delete it and rerun")
+    return summary if summary["steps"] >= cfg.agent.total_steps else None
+
+
+CHECKPOINT = "checkpoint.json"
+_CHECKPOINT_FILES = ("model.zip", "replay_buffer.npz")
+_BUFFER_ARRAYS = ("observations", "next_observations", "actions", "rewards", "dones", "timeouts")
+
+
+def write_checkpoint(out: Path, model: Any, rows: list[dict[str, Any]], seconds: float) -> None:
+    """All or nothing: the files go into a new ``checkpoints/step_<N>/`` folder, then
+    ``checkpoint.json`` (with their hashes) is written atomically and older folders removed."""
+    import shutil
+
+    step = int(model.num_timesteps)
+    folder = out / "checkpoints" / f"step_{step:09d}"
+    atomic_save_with(folder / "model.zip", lambda p: model.save(p))
+    save_replay_buffer(model.replay_buffer, folder / "replay_buffer.npz")
+    state = {
+        "num_timesteps": step,
+        "folder": folder.relative_to(out).as_posix(),
+        "sha256": {f: file_sha256(folder / f) for f in _CHECKPOINT_FILES},
+        "validation": rows,
+        "seconds": seconds,
+    }
+    atomic_write_json(out / CHECKPOINT, state)
+    for old in (out / "checkpoints").iterdir():
+        if old != folder:
+            shutil.rmtree(old, ignore_errors=True)
+
+
+def read_checkpoint(out: Path) -> dict[str, Any] | None:
+    """The last complete checkpoint's state (None: none yet), its files checked against their
+    hashes; a damaged one is a one-line error that says what to delete."""
+    path = out / CHECKPOINT
+    if not path.exists():
+        if (out / "checkpoint" / "state.json").exists():
+            raise DataError(
+                f"agent folder {str(out)!r} holds a checkpoint of an older nbv (checkpoint/); "
+                "delete that folder to retrain this agent"
+            )
+        return None
+    state = read_json(path, "agent checkpoint state")
+    restart = f"delete {str(path)!r} to restart this agent from scratch"
+    try:
+        folder = out / str(state["folder"])
+        int(state["num_timesteps"]), float(state["seconds"]), list(state["validation"])
+        hashes = dict(state["sha256"])
+    except (KeyError, TypeError, ValueError):
+        raise DataError(f"agent checkpoint state {str(path)!r} is damaged; {restart}") from None
+    for f in _CHECKPOINT_FILES:
+        if not (folder / f).is_file() or file_sha256(folder / f) != hashes.get(f):
+            raise DataError(
+                f"agent checkpoint file {str(folder / f)!r} is missing or does not match "
+                f"{CHECKPOINT}; {restart}"
+            )
+    return state
+
+
+def save_replay_buffer(buffer: Any, path: Path) -> None:
+    """SB3's replay buffer as plain arrays (the filled part only) in an npz: no pickle."""
+    n = buffer.buffer_size if buffer.full else buffer.pos
+    arrays = {
+        k: getattr(buffer, k)[:n] for k in _BUFFER_ARRAYS if getattr(buffer, k, None) is not None
+    }
+    arrays["pos"] = np.array(buffer.pos)
+    arrays["full"] = np.array(buffer.full)
+    atomic_save_npz(path, arrays)
+
+
+def load_replay_buffer(buffer: Any, path: Path) -> None:
+    """Fill ``buffer`` from :func:`save_replay_buffer`'s file (read without pickle)."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            data = {k: z[k] for k in z.files}
+    except Exception as exc:
+        raise DataError(
+            f"replay buffer {str(path)!r} cannot be read ({type(exc).__name__}: {exc})"
+        ) from None
+    try:
+        for k in _BUFFER_ARRAYS:
+            target = getattr(buffer, k, None)
+            if target is None:
+                continue
+            src = data[k]
+            if src.shape[1:] != target.shape[1:] or len(src) > len(target):
+                raise ValueError(f"{k} has shape {src.shape}, the buffer {target.shape}")
+            target[: len(src)] = src
+        buffer.pos, buffer.full = int(data["pos"]), bool(data["full"])
+    except (KeyError, ValueError) as exc:
+        raise DataError(f"replay buffer {str(path)!r} does not fit this agent ({exc})") from None
 
 
 def check_agent_name(name: str) -> None:
