@@ -93,7 +93,7 @@ def test_overrides_are_typed():
         ("scene.camera.size_px=abc", "scene.camera.size_px: invalid value 'abc'"),
         (
             "scene.camera.size_px=2",
-            "scene.camera.size_px: invalid value 2 (allowed: a number in [8",
+            "scene.camera.size_px: invalid value 2 (allowed: a finite number in [8",
         ),
         ("scene.mode=arm", "scene.mode: invalid value 'arm' (allowed: robot | objects)"),
         ("classifier.hflip=3", "classifier.hflip: invalid value 3 (allowed: bool)"),
@@ -101,6 +101,23 @@ def test_overrides_are_typed():
         ("scene.camera.eye_m=[1, 2]", "scene.camera.eye_m: invalid value [1, 2]"),
         ("agent.ent_coef=lots", "agent.ent_coef: invalid value 'lots'"),
         ("nokey", "expected key.path=value"),
+        # values that used to pass validation and fail later with a traceback (or hang)
+        ("agent.target_entropy=auto_1", "agent.target_entropy: invalid value 'auto_1'"),
+        ("agent.ent_coef=auto_x", "agent.ent_coef: invalid value 'auto_x'"),
+        ("agent.ent_coef=nan", "agent.ent_coef: invalid value 'nan'"),
+        ("agent.ent_coef=-0.1", "agent.ent_coef: invalid value '-0.1' (allowed: auto"),
+        ("env.reward_scale=.inf", "env.reward_scale: invalid value inf (allowed: a finite"),
+        ("agent.buffer_size=1000000000000", "agent.buffer_size: invalid value 1000000000000"),
+        ("dataset.poses=1000000000000", "dataset.poses: invalid value 1000000000000"),
+        ("dataset.split=[0.5, 0.5, 0]", "dataset.split: invalid value [0.5, 0.5, 0"),
+        ("dataset.split=[0.98, 0.01, 0.01]", "dataset.split"),  # 1 % of 40 poses: no image
+        ("reproduce.agents=[agent9]", "reproduce.agents: invalid value 'agent9'"),
+        ("reproduce.agents=[agent4-bogus]", "reproduce.agents: invalid value 'agent4-bogus'"),
+        (
+            "reproduce.agents=[agent5-deployable, agent4-deployable]",
+            "'agent5-deployable' starts from 'agent4-deployable', which must come before it",
+        ),
+        ("eval.policies=[agent, bogus]", "eval.policies: invalid value 'bogus'"),
     ],
 )
 def test_bad_values_name_key_value_and_allowed(override, needle):
@@ -133,8 +150,46 @@ def test_run_folder_keeps_its_config(tmp_path: Path):
     run2, cfg2 = open_run(tmp_path / "r")
     assert cfg2 == cfg
     open_run(tmp_path / "r", None, ["seed=3"])  # the same value is fine
-    with pytest.raises(ConfigError, match="seed: run has 3, given 4"):
+    # nothing made with it yet: a corrected --set replaces the stored config
+    assert open_run(tmp_path / "r", None, ["seed=5"])[1].seed == 5
+    (run / "timings.json").write_text("{}")  # now something was made with seed 5
+    with pytest.raises(ConfigError, match="seed: run has 5, given 4"):
         open_run(tmp_path / "r", None, ["seed=4"])
+
+
+def test_a_damaged_stored_config_is_one_line_not_the_paper_defaults(tmp_path: Path):
+    run, _ = open_run(tmp_path / "r", "tiny")
+    text = (run / "config.yaml").read_text()
+    cut = text[: text.index("\nagent:") + 1]  # cut at a line break: agent, eval, reproduce lost
+    (run / "config.yaml").write_text(cut)
+    with pytest.raises(ConfigError, match=r"damaged or incomplete \(no 'agent'"):
+        open_run(run)
+    (run / "config.yaml").write_text("")
+    with pytest.raises(ConfigError, match="damaged or incomplete"):
+        open_run(run)
+
+
+def test_an_empty_yaml_file_is_refused(tmp_path: Path):
+    (tmp_path / "empty.yaml").write_text("")
+    with pytest.raises(ConfigError, match="is empty"):
+        load_config(str(tmp_path / "empty.yaml"))
+
+
+def test_a_folder_of_another_tool_is_not_taken_over(tmp_path: Path):
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "report.md").write_text("someone else's")
+    with pytest.raises(ConfigError, match="not empty and is not an nbv run"):
+        open_run(other, "tiny")
+    assert (other / "report.md").read_text() == "someone else's"
+    assert not (other / "config.yaml").exists()
+
+
+def test_eval_policy_names_are_the_baselines_and_the_agent():
+    from nbv.config import EVAL_POLICIES
+    from nbv.policies import BASELINES
+
+    assert set(EVAL_POLICIES) == {"agent", *BASELINES}
 
 
 def test_round_trip_through_yaml():
@@ -159,6 +214,11 @@ def test_deployable_agent_variants():
     assert (name, cfg.env.observation, cfg.agent.init_from) == ("agent4", "paper", "")
     with pytest.raises(ConfigError, match="--agent"):
         agent_config(base, "agent7")
+
+
+def test_numeric_entropy_settings_are_accepted():
+    cfg = load_config("tiny", ["agent.ent_coef=0.1", "agent.target_entropy=-3"])
+    assert (cfg.agent.ent_coef, cfg.agent.target_entropy) == ("0.1", "-3")
 
 
 def test_reproduce_agent_names_follow_the_folder_naming_rule():

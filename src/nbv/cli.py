@@ -8,7 +8,9 @@ line on stderr with exit code 2, without a traceback.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import signal
 import sys
 import typing
 from collections.abc import Callable, Sequence
@@ -132,12 +134,14 @@ def cmd_scene_grid(args: argparse.Namespace) -> None:
 def _run(args: argparse.Namespace, config: str | None = None):  # type: ignore[no-untyped-def]
     """Open the run folder; a new one is remembered so that :func:`main` can undo it when the
     command fails before writing anything else."""
-    from nbv.run import open_run
+    from nbv.run import RunLock, open_run
 
     run = Path(args.run)
     if not (run / "config.yaml").exists():
         args.new_run = (run, run.exists())
-    return open_run(run, config if config is not None else args.config, args.overrides)
+    opened = open_run(run, config if config is not None else args.config, args.overrides)
+    args.lock = RunLock(run)  # released by main() when the command ends
+    return opened
 
 
 def cmd_dataset_generate(args: argparse.Namespace) -> None:
@@ -404,6 +408,10 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _terminated(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -415,8 +423,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not hasattr(args, "handler"):
         parser.print_help()
         return 2
+    with contextlib.suppress(ValueError):  # only the main thread may set handlers
+        signal.signal(signal.SIGTERM, _terminated)  # `kill` is treated like Ctrl-C: resumable
     try:
         return int(args.handler(args) or 0)
+    except OSError as exc:  # a full disk, a read-only folder, a path through a file, ...
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"nbv: error: {where}{exc.strerror or exc}", file=sys.stderr)
+        return 2
     except NbvError as exc:
         new_run = getattr(args, "new_run", None)
         if new_run is not None:  # failed before any work: leave no config.yaml behind
@@ -428,6 +442,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("nbv: interrupted; run the same command again to resume", file=sys.stderr)
         return 130
+    finally:
+        if getattr(args, "lock", None) is not None:
+            args.lock.release()
 
 
 if __name__ == "__main__":  # pragma: no cover

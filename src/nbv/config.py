@@ -11,6 +11,7 @@ Units are in the field names (``_m`` metres, ``_deg`` degrees, ``_px`` pixels).
 from __future__ import annotations
 
 import dataclasses
+import math
 import types
 import typing
 from dataclasses import dataclass, field
@@ -127,7 +128,10 @@ class DatasetConfig:
     """The image sets S_objects and S_robot."""
 
     poses: int = _f(
-        2000, "random poses per class (the same poses for every class and both sets)", lo=10
+        2000,
+        "random poses per class (the same poses for every class and both sets)",
+        lo=10,
+        hi=1_000_000,
     )
     split: tuple[float, float, float] = _f((0.8, 0.1, 0.1), "train/val/test fractions per class")
     sets: tuple[str, ...] = _f(("objects", "robot"), "which sets to generate: objects, robot")
@@ -239,12 +243,12 @@ class EnvConfig:
 class AgentConfig:
     """Soft Actor-Critic (stable-baselines3) with the paper's settings as defaults."""
 
-    total_steps: int = _f(900_000, "environment steps", lo=1)
+    total_steps: int = _f(900_000, "environment steps", lo=1, hi=1_000_000_000)
     batch_size: int = _f(256, "SAC batch size", lo=1)
     tau: float = _f(0.005, "target smoothing", lo=0.0, hi=1.0)
     gamma: float = _f(0.99, "discount", lo=0.0, hi=1.0)
     lr: float = _f(3e-4, "learning rate", lo=0.0)
-    buffer_size: int = _f(1_000_000, "replay buffer size", lo=1)
+    buffer_size: int = _f(1_000_000, "replay buffer size", lo=1, hi=10_000_000)
     learning_starts: int = _f(-1, "steps before learning (-1 = 1000 x number of classes)", lo=-1)
     train_freq: int = _f(1, "update every N steps", lo=1)
     gradient_steps: int = _f(1, "gradient steps per update", lo=1)
@@ -261,7 +265,7 @@ class AgentConfig:
     )
     init_from: str = _f("", "start from this agent's best weights (agent5: agent4)")
     val_every_steps: int = _f(18_000, "validation interval (steps)", lo=1)
-    val_episodes_per_object: int = _f(5, "validation episodes per object", lo=1)
+    val_episodes_per_object: int = _f(5, "validation episodes per object", lo=1, hi=10_000)
     val_steps: int = _f(10, "deterministic steps per validation episode", lo=1)
     checkpoint_every_steps: int = _f(18_000, "checkpoint (with replay buffer) interval", lo=1)
     device: str = _f("auto", "auto | cpu | cuda")
@@ -271,7 +275,9 @@ class AgentConfig:
 class EvalConfig:
     """Evaluation of policies and baselines on the same saved start poses."""
 
-    episodes_per_object: int = _f(1000, "random start poses per object (paper 1000)", lo=1)
+    episodes_per_object: int = _f(
+        1000, "random start poses per object (paper 1000)", lo=1, hi=100_000
+    )
     steps: int = _f(10, "actions per episode", lo=1)
     policies: tuple[str, ...] = _f(
         ("agent", "start_only", "random", "sweep", "greedy", "oracle"), "policies and baselines"
@@ -362,6 +368,8 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
             raise bad
         return float(value)
     if tp is str:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return str(value)  # YAML reads `ent_coef: 0.1` as a number
         if not isinstance(value, str):
             raise bad
         return value
@@ -395,11 +403,31 @@ def from_dict(cls: type, data: dict[str, Any] | None, prefix: str = "") -> Any:
         lo, hi = f.metadata.get("lo"), f.metadata.get("hi")
         for v in value if isinstance(value, tuple) else (value,):
             number = isinstance(v, (int, float)) and not isinstance(v, bool)
-            if number and (v != v or (lo is not None and v < lo) or (hi is not None and v > hi)):
+            if number and (
+                not math.isfinite(v) or (lo is not None and v < lo) or (hi is not None and v > hi)
+            ):
                 rng = f"[{'-inf' if lo is None else lo}, {'inf' if hi is None else hi}]"
-                raise ConfigError(f"{key}: invalid value {value!r} (allowed: a number in {rng})")
+                raise ConfigError(
+                    f"{key}: invalid value {value!r} (allowed: a finite number in {rng})"
+                )
         kwargs[name] = value
     return cls(**kwargs)
+
+
+def missing_key(cls: type, data: Any, prefix: str = "") -> str | None:
+    """The first key of ``cls`` that ``data`` lacks (None: complete). A stored config must be
+    complete: a file cut short would otherwise get defaults (the paper's scale) for what it lost."""
+    if not isinstance(data, dict):
+        return prefix[:-1] or "config"
+    hints = get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        if f.name not in data:
+            return f"{prefix}{f.name}"
+        if dataclasses.is_dataclass(hints[f.name]):
+            sub = missing_key(hints[f.name], data[f.name], f"{prefix}{f.name}.")  # type: ignore[arg-type]
+            if sub:
+                return sub
+    return None
 
 
 def to_dict(cfg: Any) -> dict[str, Any]:
@@ -439,8 +467,10 @@ def _read_yaml(path: Path) -> dict[str, Any]:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
         raise ConfigError(f"config file {str(path)!r}: not valid YAML ({exc})") from None
-    if data is None:
-        return {}
+    if data is None:  # an empty file is a mistake, not "the paper's defaults"
+        raise ConfigError(
+            f"config file {str(path)!r}: is empty (write at least `name: ...`, or `extends: paper`)"
+        )
     if not isinstance(data, dict):
         raise ConfigError(f"config file {str(path)!r}: expected a mapping at the top level")
     return data
@@ -525,10 +555,13 @@ def with_overrides(cfg: ExperimentConfig, *overrides: str) -> ExperimentConfig:
 
 def validate(cfg: ExperimentConfig) -> None:
     """Checks that involve more than one field."""
-    s = cfg.dataset.split
-    if abs(sum(s) - 1.0) > 1e-6 or min(s) < 0:
+    s, n = cfg.dataset.split, cfg.dataset.poses
+    n_train, n_val = int(round(s[0] * n)), int(round(s[1] * n))  # as data.generate splits
+    if abs(sum(s) - 1.0) > 1e-6 or min(s) < 0 or min(n_train, n_val, n - n_train - n_val) < 1:
         raise ConfigError(
-            f"dataset.split: invalid value {list(s)} (allowed: 3 fractions >= 0 summing to 1)"
+            f"dataset.split: invalid value {list(s)} (allowed: 3 fractions summing to 1, each "
+            f"giving at least one of the dataset.poses={cfg.dataset.poses} poses: train, "
+            "validation and test all need images)"
         )
     for name in cfg.dataset.sets:
         if name not in ("objects", "robot"):
@@ -542,15 +575,8 @@ def validate(cfg: ExperimentConfig) -> None:
         raise ConfigError(
             f"scene.camera.near_m: {cfg.scene.camera.near_m} must be below far_m {cfg.scene.camera.far_m}"
         )
-    for name in ("ent_coef", "target_entropy"):
-        v = getattr(cfg.agent, name)
-        if v != "auto" and not v.startswith("auto_"):
-            try:
-                float(v)
-            except ValueError:
-                raise ConfigError(
-                    f"agent.{name}: invalid value {v!r} (allowed: auto | a number)"
-                ) from None
+    _check_sac_number("ent_coef", cfg.agent.ent_coef, "auto | auto_<initial value> | a number > 0")
+    _check_sac_number("target_entropy", cfg.agent.target_entropy, "auto | a number")
     if not cfg.agent.net_arch or min(cfg.agent.net_arch) < 1:
         raise ConfigError(
             f"agent.net_arch: invalid value {list(cfg.agent.net_arch)} (allowed: positive sizes)"
@@ -561,11 +587,34 @@ def validate(cfg: ExperimentConfig) -> None:
             f"classifier.device: invalid value {dev!r} (allowed: auto | cpu | cuda | cuda:N)"
         )
     _check_reproduce_agents(cfg.reproduce.agents, cfg.env.observation)
+    for name in cfg.eval.policies:
+        if name not in EVAL_POLICIES:
+            raise ConfigError(
+                f"eval.policies: invalid value {name!r} (allowed: {', '.join(EVAL_POLICIES)})"
+            )
     if cfg.agent.device not in ("auto", "cpu", "cuda"):
         raise ConfigError(
             f"agent.device: invalid value {cfg.agent.device!r} (allowed: auto | cpu | cuda)"
         )
 
+
+def _check_sac_number(name: str, value: str, allowed: str) -> None:
+    """SB3's entropy settings: ``auto``, ``auto_<float>`` (ent_coef only) or a finite float."""
+    text = value
+    if name == "ent_coef" and value.startswith("auto_"):
+        text = value[len("auto_") :]
+    elif value == "auto":
+        return
+    try:
+        number = float(text)
+    except ValueError:
+        number = math.nan
+    if not math.isfinite(number) or (name == "ent_coef" and number <= 0):
+        raise ConfigError(f"agent.{name}: invalid value {value!r} (allowed: {allowed})")
+
+
+#: The agent and the baselines of nbv.policies (a test keeps the two lists equal).
+EVAL_POLICIES = ("agent", "start_only", "random", "sweep", "greedy", "oracle")
 
 AGENT_PRESETS = ("agent1", "agent2", "agent3", "agent4", "agent5")
 OBSERVATIONS = ("paper", "paper_code", "deployable")

@@ -19,6 +19,7 @@ from nbv.config import (
     from_dict,
     load_config,
     load_raw,
+    missing_key,
     save_config,
     to_dict,
     validate,
@@ -46,15 +47,27 @@ def open_run(
     overrides = list(overrides)
     if stored.exists():
         try:
-            data = yaml.safe_load(stored.read_text()) or {}
+            data = yaml.safe_load(stored.read_text())
         except yaml.YAMLError as exc:
             raise ConfigError(f"{stored}: not valid YAML ({exc})") from None
+        except (OSError, UnicodeDecodeError) as exc:
+            raise ConfigError(f"{stored}: cannot be read ({exc})") from None
+        lost = missing_key(ExperimentConfig, data)
+        if lost:
+            raise ConfigError(
+                f"{stored}: damaged or incomplete (no {lost!r}; nbv writes every key); "
+                "restore it, or start a new --run folder"
+            )
         cfg = from_dict(ExperimentConfig, data)
         validate(cfg)
         if config is not None or overrides:
             given = load_config(config, overrides) if config else with_overrides(cfg, *overrides)
             validate(given)
             diff = first_difference(to_dict(cfg), to_dict(given))
+            if diff and _untouched(run):  # nothing was made with the stored config yet
+                _check_device(given)
+                save_config(given, stored)
+                return run, given
             if diff:
                 raise ConfigError(
                     f"run folder {str(run)!r} was made with another config ({diff}); "
@@ -62,21 +75,85 @@ def open_run(
                 )
         return run, cfg
     cfg = load_config(config or "quick", overrides)
+    _check_device(cfg)
     if run.exists() and not run.is_dir():
         raise ConfigError(f"--run {str(run)!r}: exists and is not a folder")
-    run.mkdir(parents=True, exist_ok=True)
-    save_config(cfg, stored)
+    if run.is_dir() and any(run.iterdir()):
+        raise ConfigError(
+            f"--run {str(run)!r}: a folder that is not empty and is not an nbv run (no "
+            "config.yaml); give a new or empty folder"
+        )
+    try:
+        run.mkdir(parents=True, exist_ok=True)
+        save_config(cfg, stored)
+    except OSError as exc:
+        raise ConfigError(f"--run {str(run)!r}: cannot write there ({exc.strerror})") from None
     return run, cfg
+
+
+LOCK_FILE = ".nbv.lock"
+
+
+class RunLock:
+    """An exclusive lock on a run folder for one command (``flock`` on ``.nbv.lock``): a second
+    nbv process on the same folder is refused with the holder's pid and command line. The OS
+    drops the lock when the holder dies, so a crash never leaves the folder locked."""
+
+    def __init__(self, run: Path) -> None:
+        import fcntl
+        import os
+        import sys
+
+        self.path = run / LOCK_FILE
+        self._fh = open(self.path, "a+")  # noqa: SIM115 - held until release()
+        try:
+            fcntl.flock(self._fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            self._fh.seek(0)
+            holder = self._fh.read().strip() or "unknown"
+            self._fh.close()
+            raise ConfigError(
+                f"run folder {str(run)!r} is in use by another nbv process ({holder}); wait for "
+                "it to finish, or use another --run folder"
+            ) from None
+        self._fh.seek(0)
+        self._fh.truncate()
+        self._fh.write(f"pid {os.getpid()}: {' '.join(sys.argv)}\n")
+        self._fh.flush()
+
+    def release(self) -> None:
+        if not self._fh.closed:
+            self._fh.close()
+
+
+def _check_device(cfg: ExperimentConfig) -> None:
+    """A CUDA device asked for on a machine without one fails here, before any work."""
+    wanted = [d for d in (cfg.classifier.device, cfg.agent.device) if d.startswith("cuda")]
+    if not wanted:
+        return
+    import torch
+
+    if not torch.cuda.is_available():
+        raise ConfigError(
+            f"classifier.device / agent.device: invalid value {wanted[0]!r} on this machine "
+            "(no CUDA device; allowed: auto, cpu)"
+        )
+
+
+def _untouched(run: Path) -> bool:
+    """The folder holds nothing but its config.yaml (and empty folders, and its lock)."""
+    files = [p for p in run.rglob("*") if not p.is_dir()] if run.is_dir() else []
+    return sorted(p.relative_to(run) for p in files if p.name != LOCK_FILE) == [Path("config.yaml")]
 
 
 def discard_if_untouched(run: Path, folder_existed: bool) -> bool:
     """Undo :func:`open_run` of a new run folder that a failed command left with nothing but its
     config.yaml (and empty folders), so the same folder can be used again with another config.
     Returns whether it was undone."""
-    files = [p for p in run.rglob("*") if not p.is_dir()] if run.is_dir() else []
-    if [p.relative_to(run) for p in files] != [Path("config.yaml")]:
+    if not _untouched(run):
         return False
-    files[0].unlink()
+    (run / "config.yaml").unlink()
+    (run / LOCK_FILE).unlink(missing_ok=True)
     for d in sorted((p for p in run.rglob("*") if p.is_dir()), reverse=True):
         d.rmdir()
     if not folder_existed:
