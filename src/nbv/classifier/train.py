@@ -238,6 +238,7 @@ def train_classifier(
     start_epoch, best_acc, best_epoch, bad_epochs = 1, -1.0, 0, 0
     history: list[dict[str, float]] = []
     seconds_before, stopped_early = 0.0, False
+    best: dict[str, Any] | None = None  # the best epoch's payload, kept in last.pt too
     if last_path.exists():
         state = load_checkpoint(last_path)
         _check_resumable(state, recipe, last_path, out_dir)
@@ -257,7 +258,9 @@ def train_classifier(
         bad_epochs = int(state["bad_epochs"])
         history = list(state["history"])
         seconds_before, stopped_early = float(state["seconds"]), bool(state["stopped_early"])
+        best = state.get("best")
         log(f"resuming {last_path} after epoch {start_epoch - 1} (best {best_acc:.4f})")
+        _restore_best(best_path, best, last_path, log)
     elif init_checkpoint is not None:
         _load_init_weights(model, Path(init_checkpoint))
         log(f"fine-tuning from {init_checkpoint}")
@@ -331,6 +334,7 @@ def train_classifier(
                 history=history,
                 seconds=seconds,
                 stopped_early=stopped_early,
+                best=best,
             )
             _save(last_path, last)
             log(
@@ -351,6 +355,26 @@ def train_classifier(
         checkpoint=best_path,
         stopped_early=stopped_early,
     )
+
+
+def _restore_best(
+    best_path: Path, best: dict[str, Any] | None, last_path: Path, log: Callable[[str], Any]
+) -> None:
+    """A missing or damaged ``best.pt`` is written again from the copy of it in ``last.pt``."""
+    from nbv.classifier.predict import load_checkpoint
+
+    try:
+        load_checkpoint(best_path)
+        return
+    except DataError:
+        pass
+    if best is None:
+        raise DataError(
+            f"{str(best_path)!r} is missing or damaged and {str(last_path)!r} (an older nbv's) has "
+            f"no copy of it: delete {str(last_path)!r} too and rerun to train this model again"
+        )
+    _save(best_path, best)
+    log(f"restored {best_path} from {last_path}")
 
 
 def _train_one_epoch(
@@ -477,7 +501,10 @@ def _model_payload(
     return {
         "format": CHECKPOINT_FORMAT,
         "architecture": dict(arch),
-        "model": {k: v.detach().to("cpu").contiguous() for k, v in model.state_dict().items()},
+        # cloned: the payload of the best epoch is kept (in last.pt) while training goes on
+        "model": {
+            k: v.detach().to("cpu").contiguous().clone() for k, v in model.state_dict().items()
+        },
         "class_names": list(names),
         "config": dataclasses.asdict(cfg),
         "seed": int(seed),

@@ -27,7 +27,14 @@ import numpy as np
 
 from nbv.config import ExperimentConfig, to_dict
 from nbv.errors import ConfigError, DataError
-from nbv.io import atomic_save_npy, atomic_save_npz, atomic_write_json, load_npy
+from nbv.io import (
+    atomic_save_npy,
+    atomic_save_npz,
+    atomic_write_json,
+    file_sha256,
+    load_npy,
+    read_json,
+)
 from nbv.seeding import make_rng
 
 SPLITS = ("train", "val", "test")
@@ -153,9 +160,13 @@ def generate_chunk(cfg_dict: dict[str, Any], root: str, chunk: int) -> dict[str,
     for s, arr in imgs.items():
         atomic_save_npy(layout.images(s, chunk), arr)
     pose_ids = np.arange(first, first + count)
+    # the meta file is written last and holds each image file's checksum: a chunk is finished
+    # only when its meta exists and every image file matches it
+    hashes = {f"sha256_{s}": np.array(file_sha256(layout.images(s, chunk))) for s in imgs}
     atomic_save_npz(
         layout.meta(chunk),
         dict(
+            **hashes,
             pose_id=np.repeat(pose_ids, n_cls),
             label=np.tile(np.arange(n_cls), count),
             commanded=np.repeat(commanded, n_cls, axis=0),
@@ -170,16 +181,34 @@ def generate_chunk(cfg_dict: dict[str, Any], root: str, chunk: int) -> dict[str,
 
 
 # ----------------------------------------------------------------------------- driver
-def chunk_done(layout: Layout, chunk: int) -> bool:
+def chunk_problem(layout: Layout, chunk: int, sets: tuple[str, ...] | None = None) -> str | None:
+    """What is wrong with a chunk (None: finished and intact): its meta file is missing or
+    unreadable, or an image file (of ``sets``; default all) is missing or does not match the
+    checksum in the meta."""
     path = layout.meta(chunk)
     if not path.exists():
-        return False
+        return f"{path} is missing"
     try:
-        with np.load(path) as z:
+        with np.load(path, allow_pickle=False) as z:
             z["label"]
-        return True
+            hashes = {k[len("sha256_") :]: str(z[k]) for k in z.files if k.startswith("sha256_")}
     except Exception:
-        return False
+        return f"{path} is damaged"
+    if not hashes:
+        return f"{path} has no checksums (written by an older nbv)"
+    for set_name, digest in hashes.items():
+        if sets is not None and set_name not in sets:
+            continue
+        images = layout.images(set_name, chunk)
+        if not images.exists():
+            return f"{images} is missing"
+        if file_sha256(images) != digest:
+            return f"{images} does not match its checksum (damaged)"
+    return None
+
+
+def chunk_done(layout: Layout, chunk: int) -> bool:
+    return chunk_problem(layout, chunk) is None
 
 
 def generate_image_sets(
@@ -318,23 +347,28 @@ def load_image_set(run: Path, set_name: str, cfg: ExperimentConfig) -> ImageSet:
         raise DataError(
             f"no image sets in {str(run)!r}: run `nbv dataset generate --run {run}` first"
         )
-    manifest = json.loads(layout.manifest.read_text())
+    manifest = read_json(layout.manifest, "image-set manifest")
+    if not isinstance(manifest, dict) or not {"sets", "chunks", "class_names"} <= set(manifest):
+        raise DataError(
+            f"image-set manifest {str(layout.manifest)!r} is damaged: rerun `nbv dataset generate --run {run}`"
+        )
     if set_name not in manifest["sets"]:
         raise ConfigError(
             f"image set {set_name!r} was not generated in {str(run)!r} (sets: {manifest['sets']})"
         )
     total = manifest["chunks"]
     for c in range(total):
-        if not chunk_done(layout, c):
+        problem = chunk_problem(layout, c, (set_name,))
+        if problem:
             raise DataError(
-                f"{layout.meta(c)} is missing or corrupted: rerun `nbv dataset generate --run {run}`"
+                f"{problem}: rerun `nbv dataset generate --run {run}` to regenerate that chunk"
             )
     images = ChunkedImages([layout.images(set_name, c) for c in range(total)])
     meta: dict[str, list[np.ndarray]] = {}
     for c in range(total):
         with np.load(layout.meta(c)) as z:
             for k in z.files:
-                if k != "stats":
+                if k != "stats" and not k.startswith("sha256_"):
                     meta.setdefault(k, []).append(z[k])
     merged = {k: np.concatenate(v) for k, v in meta.items()}
     if len(merged["label"]) != len(images):
@@ -350,12 +384,13 @@ def export_png(
 ) -> int:
     """Write ``out/<set>/<split>/<class>/pose_XXXXX.png`` (the tree torchvision's ImageFolder reads)."""
     from nbv.imageio import save_png
+    from nbv.io import safe_name
 
     n = 0
     for s in sets or cfg.dataset.sets:
         data = load_image_set(run, s, cfg)
         for j in range(len(data.labels)):
-            name = data.class_names[data.labels[j]]
+            name = safe_name(data.class_names[data.labels[j]])
             split = SPLITS[data.split[j]]
             save_png(
                 out / s / split / name / f"pose_{data.meta['pose_id'][j]:05d}.png",
