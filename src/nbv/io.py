@@ -15,6 +15,16 @@ import numpy as np
 from nbv.errors import DataError
 
 
+def _file_mode() -> int:
+    """What ``open()`` would give a new file under this process's umask (mkstemp gives 0600)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
+_FILE_MODE = _file_mode()
+
+
 @contextmanager
 def atomic_open(path: Path | str, mode: str = "wb") -> Iterator[BinaryIO]:
     """Open a temporary file beside ``path``; on success fsync and rename it over ``path``."""
@@ -22,6 +32,7 @@ def atomic_open(path: Path | str, mode: str = "wb") -> Iterator[BinaryIO]:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        os.fchmod(fd, _FILE_MODE)
         with os.fdopen(fd, mode) as fh:
             yield fh  # type: ignore[misc]
             fh.flush()
@@ -74,9 +85,16 @@ def atomic_save_with(path: Path | str, writer: Callable[[Path], None]) -> None:
     """For libraries that insist on writing to a path themselves (torch, SB3, matplotlib)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{path.suffix}")
+    # unique per call (two processes on one folder must not share a temp file), same suffix
+    # (some writers pick the format by it)
+    fd, name = tempfile.mkstemp(
+        prefix=f".{path.name}.", suffix=f".tmp{path.suffix}", dir=path.parent
+    )
+    os.close(fd)
+    tmp = Path(name)
     try:
         writer(tmp)
+        os.chmod(tmp, _FILE_MODE)
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
@@ -116,6 +134,15 @@ def _json_default(obj: Any) -> Any:
     if isinstance(obj, Path):
         return str(obj)
     raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
+
+
+def safe_name(name: str) -> str:
+    """``name`` as one path component: no separators, no ``..``, nothing hidden (for class names
+    read from files, which a crafted manifest could make ``../../x``)."""
+    import re
+
+    clean = re.sub(r"[^A-Za-z0-9._+-]", "_", name).lstrip(".")
+    return clean or "_"
 
 
 def file_sha256(path: Path | str) -> str:

@@ -5,7 +5,6 @@ The CLI calls exactly one of these per command; ``reproduce`` calls them in orde
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 from typing import Any
@@ -33,7 +32,9 @@ def log(msg: str) -> None:
 def record_time(run: Path, stage: str, seconds: float) -> None:
     """Add this call's wall time to ``timings.json`` (summed over resumed calls)."""
     path = run / "timings.json"
-    data: dict[str, Any] = json.loads(path.read_text()) if path.exists() else {}
+    from nbv.io import read_json
+
+    data: dict[str, Any] = read_json(path, "stage timings") if path.exists() else {}
     data[stage] = round(float(data.get(stage, 0.0)) + seconds, 2)
     atomic_write_json(path, data)
 
@@ -294,7 +295,14 @@ def evaluate_agent(cfg: ExperimentConfig, run: Path, agent: str) -> dict[str, An
             if policy_name == "agent":
                 from stable_baselines3 import SAC
 
-                policy: Any = SAC.load(best, device=acfg.agent.device)
+                try:
+                    policy: Any = SAC.load(best, device=acfg.agent.device)
+                except Exception as exc:
+                    raise DataError(
+                        f"agent checkpoint {str(best)!r} cannot be loaded ({type(exc).__name__}); "
+                        f"retrain it: delete {str(agent_dir(run, name))!r} and run `nbv agent "
+                        f"train --agent {agent} --run {run}`"
+                    ) from None
             else:
                 policy = BASELINES[policy_name](
                     env, seed=acfg.seed, candidates=e.greedy_candidates, steps=e.steps

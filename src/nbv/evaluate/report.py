@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import base64
 import html
-import json
 import platform
 import re
 from pathlib import Path
@@ -52,7 +51,9 @@ def machine() -> dict[str, Any]:
 
 
 def _load(path: Path) -> Any:
-    return json.loads(path.read_text()) if path.exists() else None
+    from nbv.io import read_json
+
+    return read_json(path, "run file") if path.exists() else None
 
 
 def _ci(h: dict[str, Any]) -> str:
@@ -103,8 +104,9 @@ def seed_table(runs: list[Path]) -> list[str]:
 def build_markdown(run: Path, seeds: list[Path] | None = None) -> str:
     cfg_text = (run / "config.yaml").read_text() if (run / "config.yaml").exists() else ""
     preset = re.search(r"^name: (.*)$", cfg_text, re.M)
-    name = preset.group(1) if preset else run.name
-    out = [f"# nbv report: `{name}` ({run})", ""]
+    name = html.escape(preset.group(1) if preset else run.name)
+    # text that comes from file or folder names is escaped: the HTML page must not run it
+    out = [f"# nbv report: {name} ({html.escape(str(run))})", ""]
     out += [
         f"Preset `{name}`. Numbers from a reduced preset (quick, tiny) are not the paper's scale; the paper's "
         "numbers are in brackets or in their own column. Which observation each agent used, and whether a "
@@ -306,7 +308,7 @@ def agent_section(run: Path, s: dict[str, Any]) -> list[str]:
             "|---|---|---|---|---|",
         ]
         for k, v in m["conf_true"]["per_object"].items():
-            label = names[int(k)] if int(k) < len(names) else k
+            label = html.escape(names[int(k)]) if int(k) < len(names) else k
             out.append(
                 f"| {label} | {v['start']:.2f} | {v['first']:.2f} ({v['first_change']:+.2f}) | "
                 f"{v['best']:.2f} ({v['best_change']:+.2f}) | {v['steps_to_best']:.2f} |"

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from nbv.errors import ConfigError
+from nbv.errors import ConfigError, DataError
 from nbv.objects.mesh import TriangleMesh, boxes_to_mesh, read_mesh, write_stl
 
 __all__ = [
@@ -155,6 +155,13 @@ def make_object_set(
             f"scene.objects.mesh_scale: {mesh_scale!r} is not allowed; expected a positive number (metres per mesh unit)"
         )
     meshes = tuple(read_mesh(path).scaled(mesh_scale) for path in files)
+    for path, mesh in zip(files, meshes, strict=True):
+        if not mesh.is_watertight():
+            raise DataError(
+                f"mesh file {str(path)!r} is not a closed surface (open or non-manifold edges): it "
+                "would render as a zero-thickness shell and its in-view test would be wrong; "
+                "close it (e.g. with a mesh repair tool) or leave it out of the folder"
+            )
     return ObjectSet(
         tuple(p.stem for p in files),
         meshes,
