@@ -29,9 +29,9 @@ from nbv.objects import (
     write_stl,
 )
 
-REFERENCE = (
-    Path(__file__).resolve().parents[1] / ".." / "shared" / "reference" / "teos_l1_boxes.json"
-)
+# the fact sheet of the 36 TEOS L1 shapes (a copy of shared/reference/teos_l1_boxes.json), kept
+# in the repository so that a clone anywhere runs these tests
+REFERENCE = Path(__file__).resolve().parent / "data" / "teos_l1_boxes.json"
 ALL_NAMES = class_names("complete")
 MM3_PER_M3 = 1e9
 GRID_STEP_MM = 2.5
@@ -41,12 +41,6 @@ GRID_JITTER_MM = np.array([0.3183, 0.7071, 1.1415])  # keeps sample points off e
 @cache
 def reference() -> dict[str, Any]:
     return json.loads(REFERENCE.read_text())
-
-
-needs_reference = pytest.mark.skipif(
-    not REFERENCE.is_file(),
-    reason=f"shared TEOS reference {REFERENCE} is not available in this checkout",
-)
 
 
 def reference_boxes_mm(name: str) -> np.ndarray:
@@ -120,7 +114,6 @@ def voxel_iou(mesh_mm: TriangleMesh, boxes_mm: np.ndarray) -> float:
 # --------------------------------------------------------------------- TEOS vs the reference
 
 
-@needs_reference
 @pytest.mark.parametrize("name", ALL_NAMES)
 def test_package_boxes_and_transforms_match_reference(name: str) -> None:
     np.testing.assert_array_equal(teos_boxes_mm(name), reference_boxes_mm(name))
@@ -129,7 +122,6 @@ def test_package_boxes_and_transforms_match_reference(name: str) -> None:
     np.testing.assert_array_equal(translation_mm, reference()["mesh_transforms"][name]["t"])
 
 
-@needs_reference
 def test_volumes_match_reference_and_object_formula() -> None:
     volumes = reference()["volumes_mm3"]
     for name in ALL_NAMES:
@@ -144,7 +136,6 @@ def test_volumes_match_reference_and_object_formula() -> None:
         )
 
 
-@needs_reference
 def test_bounds_match_original_mesh_files() -> None:
     """The original frame reproduces each STL's bounding box (the reference rounds to 1 um)."""
     bboxes = reference()["bbox_mm_in_mesh_frame"]
@@ -174,7 +165,6 @@ def test_teos_meshes_are_watertight_and_free_of_non_manifold_contacts() -> None:
         ), name
 
 
-@needs_reference
 def test_voxel_iou_against_reference_boxes_is_one() -> None:
     for name in ALL_NAMES:
         mesh_mm = teos_mesh(name, "common").scaled(1000.0)

@@ -1,0 +1,342 @@
+"""Faults and bad input: all-or-nothing agent checkpoints, no code from pickles, checksummed
+image chunks, advice that works when followed, one-line errors, safe names, file modes."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from nbv.cli import main
+from nbv.config import with_overrides
+from nbv.errors import DataError
+
+NBV = [sys.executable, "-m", "nbv.cli"]
+
+
+def _agent_run(tiny_run: Path, tmp_path: Path) -> Path:
+    """A copy of the tiny run with agent4 trained (60 steps, checkpoints at 30 and 60)."""
+    run = tmp_path / "run"
+    for sub in ("images", "classifiers"):
+        shutil.copytree(tiny_run / sub, run / sub)
+    shutil.copy(tiny_run / "config.yaml", run / "config.yaml")
+    assert main(["agent", "train", "--agent", "agent4", "--run", str(run)]) == 0
+    return run
+
+
+def _nbv(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([*NBV, *args], capture_output=True, text=True, timeout=300)
+
+
+def test_agent_checkpoint_is_all_or_nothing(tiny_run: Path, tmp_path: Path):
+    run = _agent_run(tiny_run, tmp_path)
+    out = run / "agents" / "agent4"
+    state = json.loads((out / "checkpoint.json").read_text())
+    assert state["num_timesteps"] == 60 and state["folder"] == "checkpoints/step_000000060"
+    assert [p.name for p in (out / "checkpoints").iterdir()] == ["step_000000060"]
+    assert sorted(p.name for p in (out / "checkpoints" / "step_000000060").iterdir()) == [
+        "model.zip",
+        "replay_buffer.npz",
+    ]
+    # killed between the two files of the next checkpoint: model.zip written, the buffer and
+    # checkpoint.json not; the rerun (in another process) resumes from step 60 and finishes
+    partial = out / "checkpoints" / "step_000000090"
+    partial.mkdir()
+    shutil.copy(out / "checkpoints" / "step_000000060" / "model.zip", partial / "model.zip")
+    (out / "training.json").unlink()
+    proc = _nbv(
+        "agent", "train", "--agent", "agent4", "--run", str(run), "--set", "agent.total_steps=120"
+    )
+    # the run's config holds 60 steps: a longer run is another config
+    assert proc.returncode == 2 and "another config" in proc.stderr
+    cfg_text = (run / "config.yaml").read_text().replace("total_steps: 60", "total_steps: 120")
+    (run / "config.yaml").write_text(cfg_text)
+    proc = _nbv("agent", "train", "--agent", "agent4", "--run", str(run))
+    assert proc.returncode == 0, proc.stderr
+    assert "resuming at step 60" in proc.stdout
+    assert json.loads((out / "training.json").read_text())["steps"] == 120
+    assert [p.name for p in (out / "checkpoints").iterdir()] == ["step_000000120"]
+
+
+def test_finished_agent_reruns_without_loading_anything(tiny_run: Path, tmp_path: Path):
+    run = _agent_run(tiny_run, tmp_path)
+    folder = run / "agents" / "agent4" / "checkpoints" / "step_000000060"
+    (folder / "model.zip").write_bytes(b"not a zip")  # would fail if it were loaded
+    (folder / "replay_buffer.npz").write_bytes(b"not an npz")
+    proc = _nbv("agent", "train", "--agent", "agent4", "--run", str(run))
+    assert proc.returncode == 0 and "already trained (60 steps)" in proc.stdout, proc.stderr
+
+
+def test_a_checkpoint_at_the_last_step_without_summary_finishes(tiny_run: Path, tmp_path: Path):
+    """Killed after the final checkpoint, before training.json: the rerun validates nothing new
+    and writes the summary (it used to fail: SAC has no logger before learn())."""
+    run = _agent_run(tiny_run, tmp_path)
+    (run / "agents" / "agent4" / "training.json").unlink()
+    state_path = run / "agents" / "agent4" / "checkpoint.json"
+    state = json.loads(state_path.read_text())
+    state["validation"] = state["validation"][:1]  # its last validation lost too
+    state_path.write_text(json.dumps(state))
+    proc = _nbv("agent", "train", "--agent", "agent4", "--run", str(run))
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads((run / "agents" / "agent4" / "training.json").read_text())["steps"] == 60
+
+
+def test_a_crafted_replay_buffer_runs_no_code(tiny_run: Path, tmp_path: Path):
+    run = _agent_run(tiny_run, tmp_path)
+    out = run / "agents" / "agent4"
+    (out / "training.json").unlink()
+    marker = tmp_path / "pwned"
+
+    class Evil:
+        def __reduce__(self):  # type: ignore[no-untyped-def]
+            return (os.system, (f"touch {marker}",))
+
+    buffer = out / "checkpoints" / "step_000000060" / "replay_buffer.npz"
+    np.savez(buffer, observations=np.array([Evil()], dtype=object))
+    from nbv.io import file_sha256
+
+    state = json.loads((out / "checkpoint.json").read_text())
+    state["sha256"]["replay_buffer.npz"] = file_sha256(buffer)  # the attacker fixes the hash
+    (out / "checkpoint.json").write_text(json.dumps(state))
+    proc = _nbv("agent", "train", "--agent", "agent4", "--run", str(run))
+    assert proc.returncode == 2
+    assert "replay_buffer.npz" in proc.stderr and "Traceback" not in proc.stderr
+    assert not marker.exists()
+
+
+def test_damaged_checkpoint_files_are_one_line_errors(tiny_run: Path, tmp_path: Path, capsys):
+    run = _agent_run(tiny_run, tmp_path)
+    out = run / "agents" / "agent4"
+    (out / "training.json").unlink()
+    buffer = out / "checkpoints" / "step_000000060" / "replay_buffer.npz"
+    buffer.write_bytes(buffer.read_bytes()[:50])
+    assert main(["agent", "train", "--agent", "agent4", "--run", str(run)]) == 2
+    err = capsys.readouterr().err
+    assert "does not match checkpoint.json" in err and "delete" in err
+    (out / "checkpoint.json").write_text("{")
+    assert main(["agent", "train", "--agent", "agent4", "--run", str(run)]) == 2
+    assert "checkpoint.json" in capsys.readouterr().err
+    (out / "checkpoint.json").unlink()  # the advice: delete it -> trains again from scratch
+    assert main(["agent", "train", "--agent", "agent4", "--run", str(run)]) == 0
+
+
+def test_replay_buffer_round_trip_and_shape_check(tmp_path: Path):
+    from gymnasium import spaces
+    from stable_baselines3.common.buffers import ReplayBuffer
+
+    from nbv.agent.sac import load_replay_buffer, save_replay_buffer
+
+    obs, act = spaces.Box(-1, 1, (9,)), spaces.Box(-1, 1, (7,))
+    a = ReplayBuffer(50, obs, act, device="cpu")
+    rng = np.random.default_rng(0)
+    for _ in range(7):
+        a.add(
+            rng.random((1, 9)),
+            rng.random((1, 9)),
+            rng.random((1, 7)),
+            rng.random(1),
+            np.array([False]),
+            [{}],
+        )
+    save_replay_buffer(a, tmp_path / "b.npz")
+    b = ReplayBuffer(50, obs, act, device="cpu")
+    load_replay_buffer(b, tmp_path / "b.npz")
+    assert (b.pos, b.full) == (7, False)
+    for k in ("observations", "next_observations", "actions", "rewards", "dones"):
+        np.testing.assert_array_equal(getattr(a, k), getattr(b, k))
+    other = ReplayBuffer(50, spaces.Box(-1, 1, (4,)), act, device="cpu")
+    with pytest.raises(DataError, match="does not fit"):
+        load_replay_buffer(other, tmp_path / "b.npz")
+
+
+def test_damaged_image_chunk_advice_works(tiny_run: Path, tmp_path: Path, capsys):
+    from nbv.data.generate import load_image_set
+    from nbv.run import open_run
+
+    run = tmp_path / "run"
+    shutil.copytree(tiny_run / "images", run / "images")
+    shutil.copy(tiny_run / "config.yaml", run / "config.yaml")
+    _, cfg = open_run(run)
+    chunk = run / "images" / "robot" / "chunk_00002.npy"
+    good = chunk.read_bytes()
+    damaged = bytearray(good)
+    damaged[-10:] = b"0123456789"  # garbage after the header: the same size, other pixels
+    chunk.write_bytes(bytes(damaged))
+    with pytest.raises(
+        DataError, match=r"chunk_00002.npy does not match its checksum.*dataset generate"
+    ):
+        load_image_set(run, "robot", cfg)
+    assert main(["dataset", "generate", "--run", str(run)]) == 0  # the advice, followed
+    assert chunk.read_bytes() == good
+    assert len(load_image_set(run, "robot", cfg).labels) > 0
+    chunk.unlink()
+    with pytest.raises(DataError, match="chunk_00002.npy is missing"):
+        load_image_set(run, "robot", cfg)
+
+
+def test_a_deleted_best_checkpoint_is_restored_from_last(tiny_run: Path, tmp_path: Path, capsys):
+    import torch
+
+    run = tmp_path / "run"
+    for sub in ("images", "classifiers"):
+        shutil.copytree(tiny_run / sub, run / sub)
+    shutil.copy(tiny_run / "config.yaml", run / "config.yaml")
+    best = run / "classifiers" / "objects" / "best.pt"
+    before = torch.load(best, weights_only=True)["model"]
+    best.write_bytes(best.read_bytes()[:100])  # truncated: the error says to delete it
+    from nbv.classifier import Predictor
+
+    with pytest.raises(DataError, match="delete it"):
+        Predictor.from_checkpoint(best)
+    best.unlink()
+    assert main(["classifier", "train", "--model", "objects", "--run", str(run)]) == 0
+    after = torch.load(best, weights_only=True)["model"]
+    assert before.keys() == after.keys()
+    assert all(torch.equal(before[k], after[k]) for k in before)
+
+
+def test_files_follow_the_umask_and_temp_names_are_unique(tmp_path: Path, monkeypatch):
+    import nbv.io
+    from nbv.io import atomic_save_with, atomic_write_text
+
+    old = os.umask(0o022)
+    try:
+        monkeypatch.setattr(nbv.io, "_FILE_MODE", nbv.io._file_mode())  # read at import
+    finally:
+        os.umask(old)
+    atomic_write_text(tmp_path / "a.txt", "x")
+    assert (tmp_path / "a.txt").stat().st_mode & 0o777 == 0o644  # mkstemp alone gives 0600
+    seen: list[Path] = []
+
+    def writer(p: Path) -> None:
+        seen.append(p)
+        p.write_text("y")
+
+    atomic_save_with(tmp_path / "b.png", writer)
+    atomic_save_with(tmp_path / "b.png", writer)
+    assert seen[0] != seen[1] and all(p.suffix == ".png" for p in seen)
+    assert (tmp_path / "b.png").stat().st_mode & 0o777 == 0o644
+
+
+def test_class_names_from_files_cannot_leave_the_output_folder(tiny_run: Path, tmp_path: Path):
+    from nbv.io import safe_name
+
+    assert safe_name("../../x") == "_.._x"
+    assert safe_name("Object_01") == "Object_01" and safe_name("..") == "_"
+    run = tmp_path / "run"
+    shutil.copytree(tiny_run / "images", run / "images")
+    shutil.copy(tiny_run / "config.yaml", run / "config.yaml")
+    manifest = json.loads((run / "images" / "manifest.json").read_text())
+    manifest["class_names"][0] = "../../escaped"
+    (run / "images" / "manifest.json").write_text(json.dumps(manifest))
+    out = tmp_path / "png" / "inner"
+    assert main(["dataset", "export-png", "--run", str(run), "--out", str(out)]) == 0
+    written = [p for p in tmp_path.rglob("*.png")]
+    assert written and all(out in p.parents for p in written)
+
+
+def test_report_escapes_names(tmp_path: Path):
+    from nbv.run import open_run
+    from nbv.study import write_report
+
+    run, _ = open_run(tmp_path / "<img src=x onerror=alert(1)>", "tiny")
+    _, page = write_report(run)
+    assert "<img src=x onerror" not in page.read_text()
+
+
+def test_os_errors_and_damaged_files_are_one_line(tmp_path: Path, capsys):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    assert main(["dataset", "generate", "--config", "tiny", "--run", str(blocker / "r")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "Traceback" not in err and "cannot write" in err
+    from nbv.run import open_run
+    from nbv.study import record_time
+
+    run, _ = open_run(tmp_path / "r", "tiny")
+    (run / "timings.json").write_text("{garbage")
+    with pytest.raises(DataError, match="timings.json"):
+        record_time(run, "x", 1.0)
+
+
+def test_sigterm_is_an_interruption(tmp_path: Path):
+    run = tmp_path / "r"
+    proc = subprocess.Popen(
+        [
+            *NBV,
+            *("dataset", "generate", "--config", "tiny", "--run", str(run)),
+            *("--set", "dataset.workers=2", "--set", "dataset.poses=200"),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    t0 = time.monotonic()
+    while not (run / "images" / "meta").exists() and time.monotonic() - t0 < 60:
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    if proc.returncode == 0:
+        pytest.skip("the job finished before the signal arrived")
+    assert proc.returncode == 130
+    assert "interrupted; run the same command again to resume" in err
+    assert main(["dataset", "generate", "--run", str(run)]) == 0
+
+
+def test_a_config_from_a_run_is_checked_like_a_new_one(tiny_run: Path):
+    from nbv.config import load_config
+    from nbv.errors import ConfigError
+
+    cfg = load_config("tiny")
+    with pytest.raises(ConfigError, match="agent.buffer_size"):
+        with_overrides(cfg, "agent.buffer_size=100000000000")
+
+
+def test_a_second_process_on_a_run_folder_is_refused(tmp_path: Path):
+    from nbv.run import RunLock, open_run
+
+    run, _ = open_run(tmp_path / "r", "tiny")
+    lock = RunLock(run)  # as a running `nbv` command holds it
+    try:
+        proc = _nbv("report", "--run", str(run))
+        assert proc.returncode == 2 and "Traceback" not in proc.stderr
+        assert f"in use by another nbv process (pid {os.getpid()}" in proc.stderr
+    finally:
+        lock.release()
+    proc = _nbv("report", "--run", str(run))
+    assert proc.returncode == 0, proc.stderr
+
+
+def test_open_meshes_in_a_folder_are_refused(tmp_path: Path):
+    from nbv.objects import boxes_to_mesh, make_object_set, write_stl
+    from nbv.objects.mesh import TriangleMesh
+
+    cube = boxes_to_mesh([[0, 0, 0, 10, 10, 10]])
+    write_stl(tmp_path / "closed.stl", cube)
+    open_box = TriangleMesh(cube.vertices, cube.faces[:-2])  # one face missing
+    write_stl(tmp_path / "open.stl", open_box)
+    with pytest.raises(DataError, match=r"open.stl' is not a closed surface"):
+        make_object_set(str(tmp_path))
+    (tmp_path / "open.stl").unlink()
+    assert make_object_set(str(tmp_path)).names == ("closed",)
+
+
+def test_cuda_without_a_gpu_is_refused_before_writing(tmp_path: Path):
+    import torch
+
+    from nbv.errors import ConfigError
+    from nbv.run import open_run
+
+    if torch.cuda.is_available():
+        pytest.skip("this machine has CUDA")
+    with pytest.raises(ConfigError, match="'cuda' on this machine"):
+        open_run(tmp_path / "r", "tiny", ["classifier.device=cuda"])
+    assert not (tmp_path / "r").exists()
