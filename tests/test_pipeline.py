@@ -161,6 +161,8 @@ def test_agent_evaluation_and_report(tiny_run: Path, capsys):
         ]
     assert deployable_starts == starts["agent"]
     summary = json.loads((tiny_run / "eval" / "agent4-deployable" / "summary.json").read_text())
+    # the tiny classifier's outputs depend on the view: the policies see different things
+    assert len({round(h["c_diff"]["best"], 6) for h in summary["policies"].values()}) >= 5
     assert summary["policies"]["agent"]["deployable"]
     assert not summary["policies"]["greedy"]["deployable"]
 
