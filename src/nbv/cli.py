@@ -139,8 +139,10 @@ def _run(args: argparse.Namespace, config: str | None = None):  # type: ignore[n
     run = Path(args.run)
     if not (run / "config.yaml").exists():
         args.new_run = (run, run.exists())
+    # locked before open_run may write its config (released by main() when the command ends)
+    args.lock = RunLock(run) if run.is_dir() else None
     opened = open_run(run, config if config is not None else args.config, args.overrides)
-    args.lock = RunLock(run)  # released by main() when the command ends
+    args.lock = args.lock or RunLock(run)
     return opened
 
 

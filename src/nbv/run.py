@@ -78,7 +78,7 @@ def open_run(
     _check_device(cfg)
     if run.exists() and not run.is_dir():
         raise ConfigError(f"--run {str(run)!r}: exists and is not a folder")
-    if run.is_dir() and any(run.iterdir()):
+    if run.is_dir() and any(p.name != LOCK_FILE for p in run.iterdir()):
         raise ConfigError(
             f"--run {str(run)!r}: a folder that is not empty and is not an nbv run (no "
             "config.yaml); give a new or empty folder"
