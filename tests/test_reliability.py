@@ -340,3 +340,19 @@ def test_cuda_without_a_gpu_is_refused_before_writing(tmp_path: Path):
     with pytest.raises(ConfigError, match="'cuda' on this machine"):
         open_run(tmp_path / "r", "tiny", ["classifier.device=cuda"])
     assert not (tmp_path / "r").exists()
+
+
+def test_damaged_evaluation_inputs_are_one_line(tiny_run: Path, tmp_path: Path, capsys):
+    run = _agent_run(tiny_run, tmp_path)
+    starts = run / "eval" / "starts_objects.npz"
+    starts.parent.mkdir(parents=True)
+    starts.write_bytes(b"garbage")
+    assert main(["evaluate", "--agent", "agent4", "--run", str(run)]) == 2
+    err = capsys.readouterr().err
+    assert "starts_objects.npz" in err and "delete the file" in err
+    starts.unlink()  # the advice; then a truncated agent checkpoint
+    best = run / "agents" / "agent4" / "best_model.zip"
+    best.write_bytes(best.read_bytes()[:200])
+    assert main(["evaluate", "--agent", "agent4", "--run", str(run)]) == 2
+    err = capsys.readouterr().err
+    assert "best_model.zip" in err and "cannot be loaded" in err and err.count("\n") == 1
