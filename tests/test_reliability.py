@@ -356,3 +356,37 @@ def test_damaged_evaluation_inputs_are_one_line(tiny_run: Path, tmp_path: Path, 
     assert main(["evaluate", "--agent", "agent4", "--run", str(run)]) == 2
     err = capsys.readouterr().err
     assert "best_model.zip" in err and "cannot be loaded" in err and err.count("\n") == 1
+
+
+def test_the_same_step_is_committed_once(tmp_path: Path):
+    """The last checkpoint is written twice (at its step, and after the final validation): the
+    second time only checkpoint.json changes, so a kill between files cannot break it."""
+    from types import SimpleNamespace
+
+    from nbv.agent.sac import write_checkpoint
+
+    buffer = SimpleNamespace(
+        buffer_size=4,
+        full=False,
+        pos=1,
+        **{k: np.zeros((4, 1, 2)) for k in ("observations", "next_observations", "actions")},
+        rewards=np.zeros((4, 1)),
+        dones=np.zeros((4, 1)),
+        timeouts=np.zeros((4, 1)),
+    )
+    saves = []
+    model = SimpleNamespace(
+        num_timesteps=60,
+        replay_buffer=buffer,
+        save=lambda p: (saves.append(p), Path(p).write_bytes(os.urandom(16))),
+    )
+    write_checkpoint(tmp_path, model, [{"step": 30}], 1.0)
+    zip_bytes = (tmp_path / "checkpoints" / "step_000000060" / "model.zip").read_bytes()
+    write_checkpoint(tmp_path, model, [{"step": 30}, {"step": 60}], 2.0)
+    assert len(saves) == 1
+    assert (tmp_path / "checkpoints" / "step_000000060" / "model.zip").read_bytes() == zip_bytes
+    state = json.loads((tmp_path / "checkpoint.json").read_text())
+    assert state["validation"] == [{"step": 30}, {"step": 60}] and state["seconds"] == 2.0
+    model.num_timesteps = 90
+    write_checkpoint(tmp_path, model, [], 3.0)
+    assert [p.name for p in (tmp_path / "checkpoints").iterdir()] == ["step_000000090"]

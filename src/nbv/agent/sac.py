@@ -353,12 +353,20 @@ def write_checkpoint(out: Path, model: Any, rows: list[dict[str, Any]], seconds:
 
     step = int(model.num_timesteps)
     folder = out / "checkpoints" / f"step_{step:09d}"
-    atomic_save_with(folder / "model.zip", lambda p: model.save(p))
-    save_replay_buffer(model.replay_buffer, folder / "replay_buffer.npz")
+    committed = read_checkpoint(out) if (out / CHECKPOINT).exists() else None
+    if committed is not None and committed["num_timesteps"] == step:
+        # the same step again (the last one, after a final validation): the model and buffer
+        # are those already committed; rewriting them in place would break the commit
+        hashes = committed["sha256"]
+        folder = out / committed["folder"]
+    else:
+        atomic_save_with(folder / "model.zip", lambda p: model.save(p))
+        save_replay_buffer(model.replay_buffer, folder / "replay_buffer.npz")
+        hashes = {f: file_sha256(folder / f) for f in _CHECKPOINT_FILES}
     state = {
         "num_timesteps": step,
         "folder": folder.relative_to(out).as_posix(),
-        "sha256": {f: file_sha256(folder / f) for f in _CHECKPOINT_FILES},
+        "sha256": hashes,
         "validation": rows,
         "seconds": seconds,
     }
