@@ -256,12 +256,7 @@ def evaluate_agent(cfg: ExperimentConfig, run: Path, agent: str) -> dict[str, An
     name, acfg = agent_config(cfg, agent)
     # the paper's evaluation: fixed-length episodes, no stopping rule
     acfg = with_overrides(acfg, "env.confidence_threshold=0.0")
-    e = acfg.eval
-    for policy_name in e.policies:  # every check before the first write
-        if policy_name != "agent" and policy_name not in BASELINES:
-            raise ConfigError(
-                f"eval.policies: invalid value {policy_name!r} (allowed: agent, {', '.join(BASELINES)})"
-            )
+    e = acfg.eval  # its policy names are checked with the config (config.EVAL_POLICIES)
     best = agent_dir(run, name) / "best_model.zip"
     if "agent" in e.policies and not best.exists():
         raise DataError(
@@ -319,8 +314,8 @@ def evaluate_agent(cfg: ExperimentConfig, run: Path, agent: str) -> dict[str, An
             table = {k: np.array([r[k] for r in rows]) for k in rows[0]}
             metrics = evaluate_episodes(to_episodes(table), env.n_classes)
             metrics["description"] = DESCRIPTIONS.get(policy_name, policy_name)
-            metrics["knows"] = knowledge(policy_name, acfg.env.observation)._asdict()
-            metrics["deployable"] = knowledge(policy_name, acfg.env.observation).deployable
+            knows = knowledge(policy_name, acfg.env.observation)
+            metrics["knows"], metrics["deployable"] = knows._asdict(), knows.deployable
             metrics["inputs"] = inputs
             atomic_write_json(pdir / "metrics.json", metrics)
             results[policy_name] = metrics

@@ -149,7 +149,7 @@ class NextBestViewEnv(gym.Env):
         self._clipped = 0
         self._new_view = False  # the last classified image was a new view (fused)
         self._fused_poses: list[np.ndarray] = []  # where the fused views were seen from
-        self._reused = False  # this step executes a look-ahead: its probabilities are known
+        # this step executes a look-ahead: the probabilities of its view are known already
         self._preview_probs: np.ndarray | None = None
         self._renders = 0  # this episode's renders and classifications (look-ahead included)
         self._calls = 0
@@ -241,7 +241,7 @@ class NextBestViewEnv(gym.Env):
         if probs is None:
             self._new_view = False
             return
-        self._calls += 0 if self._reused else 1
+        self._calls += 0 if self._preview_probs is not None else 1
         self._probs = np.asarray(probs, dtype=np.float64).reshape(self.n_classes)
         pose = self._view.pose.achieved
         if self._steps == 0:
@@ -371,7 +371,7 @@ class NextBestViewEnv(gym.Env):
         self.scene.set_object(self._object)
         self._steps = 0
         self._renders = self._calls = 0
-        self._reused, self._preview_probs = False, None
+        self._preview_probs = None
         self._previews.clear()
         if "pose" in options:
             pose = np.asarray(options["pose"], dtype=np.float64)
@@ -401,7 +401,6 @@ class NextBestViewEnv(gym.Env):
         self._clipped = clipped
         previewed = self._previews.pop(a.tobytes(), None)
         self._previews.clear()  # the arm moves: every other preview is stale
-        self._reused = previewed is not None
         if previewed is None:
             result = self._move(self.action_to_pose(a))
             view = self._observe(result) if result.reachable else None

@@ -179,10 +179,6 @@ def build_markdown(run: Path, seeds: list[Path] | None = None) -> str:
     return "\n".join(out) + "\n"
 
 
-def _yes(flag: bool) -> str:
-    return "yes" if flag else "no"
-
-
 def _knows(h: dict[str, Any]) -> str:
     k = h["knows"]
     used = [
