@@ -12,6 +12,7 @@ import sys
 import time
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 import pytest
 
@@ -279,15 +280,26 @@ def test_sigterm_is_an_interruption(tmp_path: Path):
         stderr=subprocess.PIPE,
         text=True,
     )
+    children = Path(f"/proc/{proc.pid}/task/{proc.pid}/children")
     t0 = time.monotonic()
     while not (run / "images" / "meta").exists() and time.monotonic() - t0 < 60:
         time.sleep(0.01)
+    workers = [int(p) for p in children.read_text().split()]  # the pool (and its helpers)
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=120)
     if proc.returncode == 0:
         pytest.skip("the job finished before the signal arrived")
     assert proc.returncode == 130
     assert "interrupted; run the same command again to resume" in err
+    assert len(workers) >= 2
+    t0 = time.monotonic()
+    alive = workers
+    while alive and time.monotonic() - t0 < 10:  # orphans would run on to the end of the set
+        alive = [p for p in workers if Path(f"/proc/{p}").exists()]
+        time.sleep(0.05)
+    assert not alive, f"worker processes {alive} outlived the interrupted job"
+    made = len(list((run / "images" / "meta").glob("chunk_*.npz")))
+    assert made < 30, "the workers went on to make the whole set (40 chunks) after the signal"
     assert main(["dataset", "generate", "--run", str(run)]) == 0
 
 
@@ -379,14 +391,16 @@ def test_the_same_step_is_committed_once(tmp_path: Path):
         num_timesteps=60,
         replay_buffer=buffer,
         save=lambda p: (saves.append(p), Path(p).write_bytes(os.urandom(16))),
+        action_space=gym.spaces.Box(-1, 1, (2,)),
+        get_env=lambda: SimpleNamespace(env_method=lambda name: [{"episode": 0}]),
     )
-    write_checkpoint(tmp_path, model, [{"step": 30}], 1.0)
+    write_checkpoint(tmp_path, model, [{"step": 30}], 1.0, True)
     zip_bytes = (tmp_path / "checkpoints" / "step_000000060" / "model.zip").read_bytes()
-    write_checkpoint(tmp_path, model, [{"step": 30}, {"step": 60}], 2.0)
+    write_checkpoint(tmp_path, model, [{"step": 30}, {"step": 60}], 2.0, False)
     assert len(saves) == 1
     assert (tmp_path / "checkpoints" / "step_000000060" / "model.zip").read_bytes() == zip_bytes
     state = json.loads((tmp_path / "checkpoint.json").read_text())
     assert state["validation"] == [{"step": 30}, {"step": 60}] and state["seconds"] == 2.0
     model.num_timesteps = 90
-    write_checkpoint(tmp_path, model, [], 3.0)
+    write_checkpoint(tmp_path, model, [], 3.0, True)
     assert [p.name for p in (tmp_path / "checkpoints").iterdir()] == ["step_000000090"]

@@ -105,22 +105,45 @@ def test_killed_classifier_training_resumes_to_identical_weights(reference: Path
         assert torch.equal(a[key], b[key]), key
 
 
-def test_killed_agent_training_resumes_and_finishes(reference: Path, tmp_path: Path):
+@pytest.mark.parametrize(
+    "n_envs", [1, pytest.param(2, marks=pytest.mark.slow, id="2-subprocess-envs")]
+)
+def test_killed_agent_training_resumes_bit_identically(
+    reference: Path, tmp_path: Path, n_envs: int
+):
+    """Killed after a checkpoint and run again, an agent ends where an uninterrupted one does:
+    the same validation numbers to the last digit and the same weights."""
     import json
     import shutil
 
-    run = tmp_path / "run"
-    for sub in ("images", "classifiers"):
-        shutil.copytree(reference / sub, run / sub)
-    shutil.copy(reference / "config.yaml", run / "config.yaml")
-    state = run / "agents" / "agent4" / "checkpoint.json"
-    killed = kill_when(["agent", "train", "--agent", "agent4", "--run", str(run)], state.exists)
-    assert killed
-    run_nbv("agent", "train", "--agent", "agent4", "--run", str(run))
-    summary = json.loads((run / "agents" / "agent4" / "training.json").read_text())
-    assert summary["steps"] == 120
-    steps = [json.loads(state.read_text())["num_timesteps"]]
-    assert steps == [120]
+    import torch
+    import yaml
+
+    runs = {}
+    for kind in ("whole", "killed"):
+        run = runs[kind] = tmp_path / kind
+        for sub in ("images", "classifiers"):
+            shutil.copytree(reference / sub, run / sub)
+        config = yaml.safe_load((reference / "config.yaml").read_text())
+        config["agent"]["n_envs"] = n_envs
+        (run / "config.yaml").write_text(yaml.safe_dump(config))
+    state = runs["killed"] / "agents" / "agent4" / "checkpoint.json"
+    train = ["agent", "train", "--agent", "agent4", "--run"]
+    assert kill_when([*train, str(runs["killed"])], state.exists)
+    assert json.loads(state.read_text())["num_timesteps"] < 120
+    run_nbv(*train, str(runs["killed"]))
+    run_nbv(*train, str(runs["whole"]))
+    whole, killed = (runs[k] / "agents" / "agent4" for k in ("whole", "killed"))
+    assert json.loads((killed / "training.json").read_text())["steps"] == 120
+    assert json.loads(state.read_text())["num_timesteps"] == 120
+    assert (killed / "validation.csv").read_text() == (whole / "validation.csv").read_text()
+    from stable_baselines3 import SAC
+
+    a, b = (
+        SAC.load(d / "best_model.zip", device="cpu").policy.state_dict() for d in (whole, killed)
+    )
+    for key in a:
+        assert torch.equal(a[key], b[key]), key
 
 
 def test_corrupted_chunk_and_checkpoint_give_clear_errors(reference: Path, tmp_path: Path):

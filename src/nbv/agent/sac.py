@@ -221,6 +221,7 @@ def train_agent(
                 env=vec,
                 device=a.device,
                 tensorboard_log=str(out / "tensorboard"),
+                force_reset=False,  # keep the saved observation: the restored envs must match it
             )
         except Exception as exc:
             raise DataError(
@@ -228,7 +229,11 @@ def train_agent(
                 f"delete {str(out / 'checkpoint.json')!r} to restart this agent"
             ) from None
         load_replay_buffer(model.replay_buffer, folder / "replay_buffer.npz")
-        log(f"[{name}] resuming at step {model.num_timesteps}")
+        exact = restore_generators(model, vec, folder / "generators.json")
+        log(
+            f"[{name}] resuming at step {model.num_timesteps}"
+            + ("" if exact else " (its episodes in progress start again: not bit-identical)")
+        )
     else:
         model = SAC("MlpPolicy", vec, **kwargs)
         if init is not None:
@@ -239,8 +244,9 @@ def train_agent(
     steps_at_start = model.num_timesteps
     seconds_before = float(state["seconds"]) if state else 0.0
 
-    def save_checkpoint() -> None:
-        write_checkpoint(out, model, rows, seconds_before + time.perf_counter() - t_start)
+    def save_checkpoint(at_starts: bool) -> None:
+        seconds = seconds_before + time.perf_counter() - t_start
+        write_checkpoint(out, model, rows, seconds, at_starts)
 
     def validate() -> None:
         nonlocal best
@@ -269,6 +275,7 @@ def train_agent(
             self.next_ckpt = (
                 model.num_timesteps // a.checkpoint_every_steps + 1
             ) * a.checkpoint_every_steps
+            self.at_starts = True  # learn() begins with every env at an episode's start
             from tqdm import tqdm
 
             self.bar = tqdm(
@@ -281,13 +288,23 @@ def train_agent(
 
         def _on_step(self) -> bool:
             self.bar.update(self.training_env.num_envs)
+            self.at_starts = bool(np.all(self.locals["dones"]))  # every env begins an episode
             if self.num_timesteps >= self.next_val:
                 validate()
                 self.next_val += a.val_every_steps
-            if self.num_timesteps >= self.next_ckpt:
-                save_checkpoint()
-                self.next_ckpt += a.checkpoint_every_steps
             return True
+
+        def _on_rollout_start(self) -> None:
+            # after the gradient steps of the last rollout, where a resumed learn() begins;
+            # preferably where every env has just started an episode (then the resume is exact)
+            due = self.num_timesteps >= self.next_ckpt
+            late = self.num_timesteps >= self.next_ckpt + self.training_env.num_envs * (
+                cfg.env.steps_per_episode
+            )
+            if due and (self.at_starts or late):
+                save_checkpoint(self.at_starts)
+                every = a.checkpoint_every_steps
+                self.next_ckpt = (self.num_timesteps // every + 1) * every
 
         def _on_training_end(self) -> None:
             self.bar.close()
@@ -304,7 +321,7 @@ def train_agent(
             )
         if not rows or rows[-1]["step"] != model.num_timesteps:
             validate()
-        save_checkpoint()
+        save_checkpoint(False)  # the last one: nothing resumes from it
     finally:
         vec.close()
         val_env.close()
@@ -342,11 +359,13 @@ def _finished(out: Path, cfg: ExperimentConfig) -> dict[str, Any] | None:
 
 
 CHECKPOINT = "checkpoint.json"
-_CHECKPOINT_FILES = ("model.zip", "replay_buffer.npz")
+_CHECKPOINT_FILES = ("model.zip", "replay_buffer.npz", "generators.json")
 _BUFFER_ARRAYS = ("observations", "next_observations", "actions", "rewards", "dones", "timeouts")
 
 
-def write_checkpoint(out: Path, model: Any, rows: list[dict[str, Any]], seconds: float) -> None:
+def write_checkpoint(
+    out: Path, model: Any, rows: list[dict[str, Any]], seconds: float, at_starts: bool
+) -> None:
     """All or nothing: the files go into a new ``checkpoints/step_<N>/`` folder, then
     ``checkpoint.json`` (with their hashes) is written atomically and older folders removed."""
     import shutil
@@ -362,6 +381,7 @@ def write_checkpoint(out: Path, model: Any, rows: list[dict[str, Any]], seconds:
     else:
         atomic_save_with(folder / "model.zip", lambda p: model.save(p))
         save_replay_buffer(model.replay_buffer, folder / "replay_buffer.npz")
+        save_generators(model, folder / "generators.json", at_starts)
         hashes = {f: file_sha256(folder / f) for f in _CHECKPOINT_FILES}
     state = {
         "num_timesteps": step,
@@ -402,6 +422,73 @@ def read_checkpoint(out: Path) -> dict[str, Any] | None:
                 f"{CHECKPOINT}; {restart}"
             )
     return state
+
+
+def save_generators(model: Any, path: Path, at_starts: bool) -> None:
+    """Everything random a resumed ``learn()`` continues from, as JSON: numpy's and torch's global
+    generators (SB3 samples minibatches and actions from them), the action space's (random
+    actions before ``learning_starts``), and each env's episode start (:meth:`NextBestViewEnv.
+    episode_start`); ``exact`` when every env has just started an episode (``at_starts``), so
+    that resetting them from those starts puts them where they were."""
+    import torch
+
+    # SB3 draws minibatch indices from numpy's legacy global generator: its state, as it is
+    _, keys, pos, has_gauss, cached = np.random.get_state(legacy=True)  # noqa: NPY002
+    env = model.get_env()
+    state = {
+        "numpy": {
+            "keys": np.asarray(keys).tolist(),
+            "pos": int(pos),
+            "has_gauss": int(has_gauss),
+            "cached": float(cached),
+        },
+        "torch": torch.get_rng_state().tolist(),
+        "torch_cuda": [t.tolist() for t in torch.cuda.get_rng_state_all()]
+        if torch.cuda.is_available()
+        else [],
+        "action_space": model.action_space.np_random.bit_generator.state,
+        "episode_starts": env.env_method("episode_start"),
+        "exact": at_starts,
+    }
+    atomic_write_json(path, state)
+
+
+def restore_generators(model: Any, vec: Any, path: Path) -> bool:
+    """Put back :func:`save_generators`' state after ``SAC.load`` (which reseeds everything) and
+    start each env's episode again from its start; True when that makes the resume exact."""
+    import torch
+
+    state = read_json(path, "agent checkpoint generators")
+    try:
+        vec.reset()  # uses up the seeds SAC.load gave the envs (a seeded reset restarts them)
+        for i, start in enumerate(state["episode_starts"]):
+            vec.env_method("replay_episode_start", start, indices=[i])
+        obs = vec.reset()
+        np.random.set_state(  # noqa: NPY002
+            (
+                "MT19937",
+                np.asarray(state["numpy"]["keys"], dtype=np.uint32),
+                state["numpy"]["pos"],
+                state["numpy"]["has_gauss"],
+                state["numpy"]["cached"],
+            )
+        )
+        torch.set_rng_state(torch.tensor(state["torch"], dtype=torch.uint8))
+        if state["torch_cuda"] and torch.cuda.is_available():
+            torch.cuda.set_rng_state_all(
+                [torch.tensor(t, dtype=torch.uint8) for t in state["torch_cuda"]]
+            )
+        model.action_space.np_random.bit_generator.state = state["action_space"]
+        exact = bool(state["exact"])
+    except (KeyError, TypeError, ValueError, IndexError) as exc:
+        raise DataError(
+            f"agent checkpoint file {str(path)!r} is damaged ({type(exc).__name__}); "
+            f"delete {str(path.parent.parent.parent / CHECKPOINT)!r} to restart this agent"
+        ) from None
+    exact = exact and np.array_equal(obs, model._last_obs)
+    model._last_obs = obs
+    model._last_episode_starts = np.ones(vec.num_envs, dtype=bool)
+    return exact
 
 
 def save_replay_buffer(buffer: Any, path: Path) -> None:

@@ -14,11 +14,11 @@ object, are resampled within the chunk and counted.
 
 from __future__ import annotations
 
+import functools
 import json
 import multiprocessing
 import time
 from collections.abc import Callable
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -241,16 +241,16 @@ def generate_image_sets(
                 if progress:
                     progress(done, total)
         else:
+            # a multiprocessing pool, not an executor: leaving the block (an error, Ctrl-C,
+            # SIGTERM) terminates the workers at once; a chunk cut short leaves only a
+            # temporary file, removed above on the next run
             ctx = multiprocessing.get_context("spawn")
-            with ProcessPoolExecutor(n_workers, mp_context=ctx) as pool:
-                pending = {pool.submit(generate_chunk, cfg_dict, str(layout.root), c) for c in todo}
-                while pending:
-                    finished, pending = wait(pending, return_when=FIRST_COMPLETED)
-                    for f in finished:
-                        f.result()
-                        done += 1
-                        if progress:
-                            progress(done, total)
+            work = functools.partial(generate_chunk, cfg_dict, str(layout.root))
+            with ctx.Pool(n_workers) as pool:
+                for _ in pool.imap_unordered(work, todo):
+                    done += 1
+                    if progress:
+                        progress(done, total)
     stats = np.zeros(3, dtype=np.int64)
     for c in range(total):
         with np.load(layout.meta(c)) as z:

@@ -139,6 +139,7 @@ class NextBestViewEnv(gym.Env):
         )
         self._box_lo, self._box_hi = self.scene.box_lo_m, self.scene.box_hi_m
         self._episode = -1
+        self._episode_start: dict[str, Any] = {}
         self._object = 0
         self._steps = 0
         self._view: View | None = None
@@ -342,6 +343,17 @@ class NextBestViewEnv(gym.Env):
             "env: no reachable in-view start pose in 200 tries; check scene.box_min_m/box_max_m and scene.arm"
         )
 
+    def episode_start(self) -> dict[str, Any]:
+        """What the current episode's reset drew from (its episode index and the generator's
+        state before the draws), as JSON: :meth:`replay_episode_start` makes the next unseeded
+        reset start the same episode again (an agent's checkpoint resumes bit-identically)."""
+        return self._episode_start
+
+    def replay_episode_start(self, state: dict[str, Any]) -> None:
+        """Make the next ``reset()`` without a seed draw the episode ``state`` describes."""
+        self.np_random.bit_generator.state = state["rng"]
+        self._episode = int(state["episode"])
+
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
@@ -365,6 +377,7 @@ class NextBestViewEnv(gym.Env):
         super().reset(seed=seed)
         if seed is not None:
             self._episode = -1
+        self._episode_start = {"episode": self._episode, "rng": self.np_random.bit_generator.state}
         self._episode += 1
         options = options or {}
         self._object = int(options["object"]) if "object" in options else self._next_object()
