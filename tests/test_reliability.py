@@ -44,6 +44,7 @@ def test_agent_checkpoint_is_all_or_nothing(tiny_run: Path, tmp_path: Path):
     assert state["num_timesteps"] == 60 and state["folder"] == "checkpoints/step_000000060"
     assert [p.name for p in (out / "checkpoints").iterdir()] == ["step_000000060"]
     assert sorted(p.name for p in (out / "checkpoints" / "step_000000060").iterdir()) == [
+        "generators.json",
         "model.zip",
         "replay_buffer.npz",
     ]
