@@ -270,3 +270,39 @@ def test_end_step_checks_its_probabilities_against_begin_step(fake_classifier):
             env.reset()
     assert seen == {True, False}
     env.close()
+
+
+@pytest.mark.parametrize("mode", ["objects", "robot"])
+def test_the_hand_view_follows_the_held_object(fake_classifier, mode):
+    """In the hand view the env sees the window around the object's frame: in objects mode the
+    object sits at the image centre whatever the pose, and "in view" means inside the window."""
+    env = make(fake_classifier, f"scene.mode={mode}", "scene.camera.view=hand")
+    try:
+        _, info = env.reset(seed=3)
+        assert info["in_view"]
+        for a in np.random.default_rng(0).uniform(-1, 1, (4, 7)):
+            *_, info = env.step(a)
+            scene = env.scene
+            assert info["in_view"] == scene.in_view()
+            uv, _ = scene.camera.project(scene.object_pose[None, :3])
+            np.testing.assert_allclose(uv[0], [24.0, 24.0], atol=1e-6)  # 48 px: the centre
+            if mode == "objects" and info["in_view"]:
+                ys, xs = np.nonzero((scene.render() < 250).any(axis=2))
+                assert abs(xs.mean() - 24) < 8 and abs(ys.mean() - 24) < 8
+    finally:
+        env.close()
+
+
+def test_an_episode_start_can_be_replayed(fake_classifier):
+    """What a checkpointed agent resumes from: the state an episode's reset drew from."""
+    env = make(fake_classifier, "scene.mode=robot", "env.object_order=random")
+    try:
+        env.reset(seed=5)
+        obs, info = env.reset()
+        start = env.episode_start()  # what this episode's reset drew from
+        env.reset()
+        env.replay_episode_start(start)
+        again, info2 = env.reset()
+        assert np.array_equal(obs, again) and info["true_class"] == info2["true_class"]
+    finally:
+        env.close()

@@ -540,3 +540,78 @@ def test_cli_info_stdout_is_pure_json_in_a_real_process(tmp_path: Path) -> None:
     (line,) = proc.stdout.splitlines()
     assert set(json.loads(line)) == VIEW_KEYS
     assert "pybullet build time" not in proc.stderr + proc.stdout
+
+
+@pytest.mark.parametrize("mode", ["objects", "robot"])
+def test_the_hand_view_is_a_crop_of_the_full_frame(objects3, mode: str) -> None:  # type: ignore[no-untyped-def]
+    """The hand view at 128 px equals the full frame at 2048 px sampled at the window's pixel
+    centres: the same silhouettes (IoU >= 0.9) and nearly the same pixels. (At 64 px the
+    silhouettes are too small for an IoU test: one pixel of rim is ~15 % of a 250-px one.)"""
+    size, big_size = 128, 2048
+    cfg = tiny_scene_config(size, **{"camera.view": "hand", "camera.window_m": "0.2"})
+    with Scene(cfg, objects3, mode=mode) as scene:
+        full = Camera(scene.world, dataclasses.replace(cfg.camera, view="full", size_px=big_size))
+        rng = np.random.default_rng(3)
+        compared = 0
+        for k, pose in enumerate(scene.sample_poses(rng, 30)):
+            scene.set_object(k % scene.n_classes)
+            if not scene.move_to(pose).reachable or not scene.in_view():
+                continue
+            hand = scene.camera.render(segmentation=True)
+            assert hand.segmentation is not None
+            ours = hand.segmentation == scene.object_body
+            if ours.sum() < 200:  # the hand hides the object: nothing to compare
+                continue
+            big = full.render(segmentation=True)
+            assert big.segmentation is not None
+            w, f = scene.camera.window, full.field
+            centres = (np.arange(size) + 0.5) / size
+            a = w.left + centres * (w.right - w.left)  # columns
+            b = w.top - centres * (w.top - w.bottom)  # rows
+            u = (big_size * (a - f.left) / (f.right - f.left)).astype(int)
+            v = (big_size * (f.top - b) / (f.top - f.bottom)).astype(int)
+            theirs = big.segmentation[v[:, None], u[None, :]] == scene.object_body
+            iou = (ours & theirs).sum() / (ours | theirs).sum()
+            assert iou >= 0.9, iou
+            crop = big.rgb[v[:, None], u[None, :]]
+            diff = np.abs(hand.rgb.astype(int) - crop.astype(int)).mean()
+            assert diff < 4.0, diff
+            compared += 1
+            if compared == 3:
+                break
+        assert compared == 3
+
+
+def test_the_hand_window_follows_the_object_and_must_fit_the_camera(objects3) -> None:  # type: ignore[no-untyped-def]
+    cfg = tiny_scene_config(64, **{"camera.view": "hand", "camera.window_m": "0.2"})
+    with Scene(cfg, objects3, mode="objects") as scene:
+        scene.set_object(0)
+        cam = scene.camera
+        ahead = np.array([*(cam.eye + 0.6 * cam.forward), 0.0, 0.0, 0.0, 1.0])
+        scene.move_to(ahead)
+        uv, _ = cam.project(ahead[None, :3])
+        np.testing.assert_allclose(uv[0], [32.0, 32.0], atol=1e-9)  # the frame at the centre
+        assert scene.in_view()
+        # the window is 0.2 m wide at the object's depth: a point 0.09 m to the side is inside
+        # (near the right border), one 0.11 m to the side is outside
+        near_edge = cam.project((ahead[:3] + 0.09 * cam.right)[None])[0][0]
+        assert 60 < near_edge[0] < 64
+        assert cam.project((ahead[:3] + 0.11 * cam.right)[None])[0][0][0] > 64
+        # moved sideways, the window goes with it: the object stays centred
+        side = ahead.copy()
+        side[:3] += 0.05 * cam.up
+        scene.move_to(side)
+        np.testing.assert_allclose(cam.project(side[None, :3])[0][0], [32.0, 32.0], atol=1e-9)
+        assert scene.in_view() and scene.in_view(ahead)
+        # a window that leaves the camera's field of view is out of view, though the object
+        # is inside its own window
+        f = cam.field
+        edge = cam.eye + 0.6 * cam.forward + 0.6 * f.right * cam.right  # at the frame's border
+        assert not scene.in_view(np.array([*edge, 0.0, 0.0, 0.0, 1.0]))
+        # the full view of the same camera sees that pose is cut too, and the centre pose in view
+        full = Scene(tiny_scene_config(64), objects3, mode="objects")
+        try:
+            full.set_object(0)
+            assert full.in_view(ahead) and not full.in_view(np.array([*edge, 0.0, 0.0, 0.0, 1.0]))
+        finally:
+            full.close()

@@ -84,6 +84,8 @@ def _scene_config(args: argparse.Namespace):  # type: ignore[no-untyped-def]
         overrides.append(f"scene.camera.size_px={args.size}")
     if getattr(args, "mode", None):
         overrides.append(f"scene.mode={args.mode}")
+    if getattr(args, "view", None):
+        overrides.append(f"scene.camera.view={args.view}")
     return load_config(args.config or "quick", overrides)
 
 
@@ -303,6 +305,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--random", type=int, metavar="N", help="N random poses in the action box")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--size", type=int, default=None, help="image size in pixels")
+    p.add_argument(
+        "--view",
+        choices=["full", "hand"],
+        default=None,
+        help="the camera's whole frame or the window around the hand (default: the config's)",
+    )
     p.add_argument("--out", required=True, help="PNG file (numbered when --random N > 1)")
     p.add_argument("--info", action="store_true", help="print one JSON line per image")
     _config_args(p)
@@ -311,6 +319,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--poses", type=int, default=4)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--size", type=int, default=96)
+    p.add_argument(
+        "--view",
+        choices=["full", "hand"],
+        default=None,
+        help="the camera's whole frame or the window around the hand (default: the config's)",
+    )
     _config_args(p)
 
     def run_args(p: argparse.ArgumentParser) -> None:

@@ -96,6 +96,15 @@ class CameraConfig:
     )
     near_m: float = _f(0.01, "near clipping plane", lo=1e-4)
     far_m: float = _f(2.0, "far clipping plane", lo=1e-3)
+    view: Literal["full", "hand"] = _f(
+        "full",
+        "full = the camera's whole frame (the paper's); hand = only a square window of side "
+        "window_m around the held object's frame (where the arm's forward kinematics puts it), "
+        "rendered directly at size_px: the same camera, a narrower off-centre projection",
+    )
+    window_m: float = _f(
+        0.2, "hand view: side of the square window at the held object's depth (m)", lo=0.01, hi=5.0
+    )
 
 
 @dataclass(frozen=True)

@@ -117,6 +117,8 @@ def evaluate_classifiers(cfg: ExperimentConfig, run: Path) -> dict[str, Any]:
     results: dict[str, Any] = {
         "preset": cfg.name,
         "image_size_px": cfg.scene.camera.size_px,
+        "view": cfg.scene.camera.view,
+        "window_m": cfg.scene.camera.window_m if cfg.scene.camera.view == "hand" else None,
         "width": cfg.classifier.width,
         "models": {},
     }
@@ -175,10 +177,17 @@ def evaluate_classifiers(cfg: ExperimentConfig, run: Path) -> dict[str, Any]:
     return results
 
 
+def _view_words(results: dict[str, Any]) -> str:
+    if results.get("view") == "hand":
+        return f"hand view: a {results['window_m']:g} m window around the hand"
+    return "full frame"
+
+
 def accuracy_markdown(results: dict[str, Any]) -> str:
     lines = [
         f"Classifier accuracy (%) on the test sets, preset `{results['preset']}` "
-        f"({results['image_size_px']} px, width x{results['width']}); paper (224 px, full width) in brackets.",
+        f"({results['image_size_px']} px, {_view_words(results)}, width x{results['width']}); "
+        "paper (224 px, full frame, full width) in brackets.",
         "",
         "| model | object-only set (S_objects) | robot set (S_robot) |",
         "|---|---|---|",

@@ -118,6 +118,7 @@ class Scene:
 
     def _place_object(self, pose: np.ndarray) -> None:
         self.object_pose = np.asarray(pose, dtype=np.float64)
+        self.camera.aim(self.object_pose[:3])  # the hand view follows the held object's frame
         if self.object_body >= 0:
             self.world.call(
                 "resetBasePositionAndOrientation",
@@ -192,8 +193,11 @@ class Scene:
         return transform_points(self._points[self.object_index], pose[:3], pose[3:7])
 
     def in_view(self, pose: np.ndarray | None = None) -> bool:
-        """Whether the object, where it is now or at ``pose``, lies fully inside the image."""
-        return self.camera.fully_in_view(self.object_points_world(pose))
+        """Whether the object, where it is now or at ``pose``, lies fully inside the image (in
+        the hand view: inside the window around its frame, and the window inside the camera's
+        field of view)."""
+        pose = self.object_pose if pose is None else np.asarray(pose, dtype=np.float64)
+        return self.camera.fully_in_view(self.object_points_world(pose), pose[:3])
 
     def render(self) -> np.ndarray:
         return self.camera.render().rgb

@@ -112,7 +112,13 @@ def contact_sheet(
                     if j == 0 and m == 0:
                         ax.set_ylabel(objects.names[row].replace("_", " "), fontsize=7)
         fig.suptitle(
-            f"nbv scene: {n} TEOS L1 shapes ({cfg.objects.set}), {size_px} px, camera eye {list(cfg.camera.eye_m)}",
+            f"nbv scene: {n} TEOS L1 shapes ({cfg.objects.set}), {size_px} px, "
+            + (
+                f"hand view ({cfg.camera.window_m:g} m window)"
+                if cfg.camera.view == "hand"
+                else "full view"
+            )
+            + f", camera eye {list(cfg.camera.eye_m)}",
             fontsize=8,
         )
         fig.tight_layout(pad=0.3, rect=(0, 0, 1, 1 - 0.5 / (n * 1.1 + 0.6)))
