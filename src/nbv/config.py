@@ -103,7 +103,11 @@ class CameraConfig:
         "rendered directly at size_px: the same camera, a narrower off-centre projection",
     )
     window_m: float = _f(
-        0.2, "hand view: side of the square window at the held object's depth (m)", lo=0.01, hi=5.0
+        0.25,
+        "hand view: side of the square window at the held object's depth (m); 0.25 fits every TEOS "
+        "shape in every orientation in the default action box (0.2 cuts 28 % of them)",
+        lo=0.01,
+        hi=5.0,
     )
 
 

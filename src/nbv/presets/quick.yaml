@@ -2,14 +2,14 @@
 # Labelled "quick" in every output: 200 poses per class (paper 2000), 64 px images (paper 224), a
 # half-width BasicNet, short training, 12k SAC steps per agent (paper 900k), few evaluation
 # episodes. docs/CLASSIFIER.md has the accuracy-vs-resolution-vs-time table behind the choice.
-# The hand view: the camera renders only a 0.2 m window around the held object (docs/SCENE.md),
+# The hand view: the camera renders only a 0.25 m window around the held object (docs/SCENE.md),
 # so the 64 px image shows the object, not the room (the full frame gave it ~12 px).
 name: quick
 scene:
   camera:
     size_px: 64
     view: hand
-    window_m: 0.2
+    window_m: 0.25
 dataset:
   poses: 200
   chunk_size: 512
