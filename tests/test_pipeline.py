@@ -346,3 +346,31 @@ def test_batched_vec_env_matches_subprocess_envs_and_trains(tiny_run: Path):
     finally:
         plain.close()
         batched.close()
+
+
+def test_image_sets_in_the_hand_view(tmp_path: Path):
+    """`scene.camera.view=hand` reaches the image sets: the manifest says so, and in the
+    object-only set every object sits at the image centre and fills more of it than in the
+    full frame (the same poses)."""
+    from nbv.data.generate import load_image_set
+    from nbv.run import open_run
+    from nbv.study import generate_dataset
+
+    filled = {}
+    for view in ("full", "hand"):
+        run, cfg = open_run(
+            tmp_path / view,
+            "tiny",
+            ["dataset.poses=10", f"scene.camera.view={view}", "scene.camera.window_m=0.25"],
+        )
+        manifest = generate_dataset(cfg, run)
+        assert manifest["view"] == view
+        assert manifest["window_m"] == (0.25 if view == "hand" else None)
+        images = load_image_set(run, "objects", cfg).images[np.arange(10 * 3)]
+        dark = (images < 250).any(axis=3)  # object pixels (white background)
+        filled[view] = dark.mean()
+        if view == "hand":
+            for mask in dark:
+                ys, xs = np.nonzero(mask)
+                assert abs(xs.mean() - 24) < 8 and abs(ys.mean() - 24) < 8
+    assert filled["hand"] > 3 * filled["full"]

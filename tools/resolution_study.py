@@ -17,6 +17,9 @@ already in results.json is skipped. Run from the repository root, one experiment
 
   OMP_NUM_THREADS=1 .venv/bin/python tools/resolution_study.py --epochs 10 --lr-step-epochs 4
 
+One view, window and seed per --root (``--view full|hand --window 0.25 --seed 1``), so that a
+table never mixes them.
+
 (docs/CLASSIFIER.md gives the exact calls behind its table.)
 
 Times are wall times of this process; with --threads 1 on a machine whose other cores are busy
@@ -60,6 +63,16 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "--patience", type=int, default=-1, help="early-stopping patience (-1 = the quick preset's)"
     )
     p.add_argument("--poses", type=int, default=0, help="poses per class (0 = the quick preset's)")
+    p.add_argument(
+        "--view",
+        choices=["full", "hand"],
+        default=None,
+        help="scene.camera.view (default: the quick preset's); one view per --root",
+    )
+    p.add_argument(
+        "--window", type=float, default=0.0, help="scene.camera.window_m (0 = the quick preset's)"
+    )
+    p.add_argument("--seed", type=int, default=0, help="the run's seed (poses, split, weights)")
     p.add_argument(
         "--threads", type=int, default=1, help="torch CPU threads (training + inference)"
     )
@@ -280,8 +293,11 @@ def markdown_table(results: dict[str, Any]) -> str:
     s = results.get("settings", {})
     qe = s.get("quick_epochs", {})
     budget_epochs = qe.get("objects", 0) + qe.get("robot", 0) + qe.get("robot_pre", 0)
+    view = s.get("view", "full")
+    scene = f"hand view ({s.get('window_m')} m window)" if view == "hand" else "full frame"
     lines = [
-        f"Test accuracy (%, {s.get('n_test', '?')} test images per set), {s.get('poses', '?')} poses "
+        f"Test accuracy (%, {s.get('n_test', '?')} test images per set), {scene}, seed "
+        f"{s.get('seed', 0)}, {s.get('poses', '?')} poses "
         f"per class, E epochs per model (StepLR every S), {s.get('threads', '?')} torch thread(s); "
         "times in seconds, inference in ms per image.",
         "",
@@ -353,10 +369,15 @@ def main(argv: list[str] | None = None) -> int:
     epochs = args.epochs or quick.classifier.epochs
     lr_step = args.lr_step_epochs or quick.classifier.lr_step_epochs
     poses = args.poses or quick.dataset.poses
+    view = args.view or quick.scene.camera.view
+    window = args.window or quick.scene.camera.window_m
     base = [
         "dataset.workers=1",
         f"dataset.poses={poses}",
         f"classifier.threads={args.threads}",
+        f"scene.camera.view={view}",
+        f"scene.camera.window_m={window}",
+        f"seed={args.seed}",
     ]
     patience = args.patience if args.patience >= 0 else quick.classifier.patience
     recipe = [
@@ -366,6 +387,9 @@ def main(argv: list[str] | None = None) -> int:
         f"classifier.patience={patience}",
     ]
     settings = {
+        "view": view,
+        "window_m": window if view == "hand" else None,
+        "seed": args.seed,
         "poses": poses,
         "epochs": epochs,
         "lr_step_epochs": lr_step,
@@ -383,7 +407,14 @@ def main(argv: list[str] | None = None) -> int:
         "command": " ".join([Path(sys.executable).name, *sys.argv]),
     }
     if results["settings"] and any(
-        results["settings"].get(k) != settings[k] for k in ("poses", "threads")
+        results["settings"].get(k, before) != settings[k]
+        for k, before in (
+            ("poses", None),
+            ("threads", None),
+            ("view", "full"),  # results from before the hand view were full-frame ones
+            ("window_m", None),
+            ("seed", 0),
+        )
     ):
         print(
             f"{out} holds results for other settings ({results['settings']}); use another --root",

@@ -76,6 +76,15 @@ def cmd_objects_export(args: argparse.Namespace) -> None:
 
 
 # ----------------------------------------------------------------------------- scene
+def _view_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--view",
+        choices=["full", "hand"],
+        default=None,
+        help="the camera's whole frame or the window around the hand (default: the config's)",
+    )
+
+
 def _scene_config(args: argparse.Namespace):  # type: ignore[no-untyped-def]
     from nbv.config import load_config
 
@@ -305,12 +314,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--random", type=int, metavar="N", help="N random poses in the action box")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--size", type=int, default=None, help="image size in pixels")
-    p.add_argument(
-        "--view",
-        choices=["full", "hand"],
-        default=None,
-        help="the camera's whole frame or the window around the hand (default: the config's)",
-    )
+    _view_arg(p)
     p.add_argument("--out", required=True, help="PNG file (numbered when --random N > 1)")
     p.add_argument("--info", action="store_true", help="print one JSON line per image")
     _config_args(p)
@@ -319,12 +323,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--poses", type=int, default=4)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--size", type=int, default=96)
-    p.add_argument(
-        "--view",
-        choices=["full", "hand"],
-        default=None,
-        help="the camera's whole frame or the window around the hand (default: the config's)",
-    )
+    _view_arg(p)
     _config_args(p)
 
     def run_args(p: argparse.ArgumentParser) -> None:

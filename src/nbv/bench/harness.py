@@ -485,6 +485,7 @@ def run_bench(
         "config": config,
         "quick": quick,
         "size_px": cfg.scene.camera.size_px,
+        "view": cfg.scene.camera.view,
         "machine": machine_info(),
     }
     log("bench: components")

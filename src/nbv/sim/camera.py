@@ -149,14 +149,14 @@ class Camera:
         self, points_world: np.ndarray, centre_world: np.ndarray | None = None
     ) -> bool:
         """Whether every point projects inside the image and between the clipping planes; in
-        the hand view, inside the window around ``centre_world``, which must itself lie inside
-        the camera's field of view.
+        the hand view, inside the window around ``centre_world`` (default: the window aimed
+        at now), which must itself lie inside the camera's field of view.
 
         With the object's mesh vertices this is exact for "the image border does not cut the
         silhouette" (the silhouette lies inside the convex hull of the projected vertices).
         The first implementation projected only 2 corners of the bounding box.
         """
-        w = self.window_at(centre_world) if self.hand else self.field
+        w = self.window if centre_world is None else self.window_at(centre_world)
         f = self.field
         if not (
             f.left <= w.left and w.right <= f.right and f.bottom <= w.bottom and w.top <= f.top
