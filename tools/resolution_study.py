@@ -293,8 +293,9 @@ def markdown_table(results: dict[str, Any]) -> str:
     s = results.get("settings", {})
     qe = s.get("quick_epochs", {})
     budget_epochs = qe.get("objects", 0) + qe.get("robot", 0) + qe.get("robot_pre", 0)
-    view = s.get("view", "full")
-    scene = f"hand view ({s.get('window_m')} m window)" if view == "hand" else "full frame"
+    from nbv.config import view_words
+
+    scene = view_words(s.get("view", "full"), s.get("window_m"))
     lines = [
         f"Test accuracy (%, {s.get('n_test', '?')} test images per set), {scene}, seed "
         f"{s.get('seed', 0)}, {s.get('poses', '?')} poses "

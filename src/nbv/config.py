@@ -110,6 +110,16 @@ class CameraConfig:
         hi=5.0,
     )
 
+    @property
+    def window_used_m(self) -> float | None:
+        """The hand window's side (m), or None in the full view (no window is used)."""
+        return self.window_m if self.view == "hand" else None
+
+
+def view_words(view: str, window_m: float | None) -> str:
+    """How outputs name a camera view (from a config or from a file that recorded it)."""
+    return f"hand view ({window_m:g} m window)" if view == "hand" else "full frame"
+
 
 @dataclass(frozen=True)
 class SceneConfig:

@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from nbv.config import ExperimentConfig, agent_folder_name, with_overrides
+from nbv.config import ExperimentConfig, agent_folder_name, view_words, with_overrides
 from nbv.errors import ConfigError, DataError
 from nbv.io import atomic_write_csv, atomic_write_json, atomic_write_text
 
@@ -118,7 +118,7 @@ def evaluate_classifiers(cfg: ExperimentConfig, run: Path) -> dict[str, Any]:
         "preset": cfg.name,
         "image_size_px": cfg.scene.camera.size_px,
         "view": cfg.scene.camera.view,
-        "window_m": cfg.scene.camera.window_m if cfg.scene.camera.view == "hand" else None,
+        "window_m": cfg.scene.camera.window_used_m,
         "width": cfg.classifier.width,
         "models": {},
     }
@@ -177,16 +177,11 @@ def evaluate_classifiers(cfg: ExperimentConfig, run: Path) -> dict[str, Any]:
     return results
 
 
-def _view_words(results: dict[str, Any]) -> str:
-    if results.get("view") == "hand":
-        return f"hand view: a {results['window_m']:g} m window around the hand"
-    return "full frame"
-
-
 def accuracy_markdown(results: dict[str, Any]) -> str:
     lines = [
         f"Classifier accuracy (%) on the test sets, preset `{results['preset']}` "
-        f"({results['image_size_px']} px, {_view_words(results)}, width x{results['width']}); "
+        f"({results['image_size_px']} px, {view_words(results.get('view', 'full'), results.get('window_m'))}, "
+        f"width x{results['width']}); "
         "paper (224 px, full frame, full width) in brackets.",
         "",
         "| model | object-only set (S_objects) | robot set (S_robot) |",

@@ -271,10 +271,8 @@ def train_agent(
     class Hooks(BaseCallback):
         def __init__(self) -> None:
             super().__init__()
-            self.next_val = (model.num_timesteps // a.val_every_steps + 1) * a.val_every_steps
-            self.next_ckpt = (
-                model.num_timesteps // a.checkpoint_every_steps + 1
-            ) * a.checkpoint_every_steps
+            self.next_val = _next_multiple(model.num_timesteps, a.val_every_steps)
+            self.next_ckpt = _next_multiple(model.num_timesteps, a.checkpoint_every_steps)
             self.at_starts = True  # learn() begins with every env at an episode's start
             from tqdm import tqdm
 
@@ -303,8 +301,7 @@ def train_agent(
             )
             if due and (self.at_starts or late):
                 save_checkpoint(self.at_starts)
-                every = a.checkpoint_every_steps
-                self.next_ckpt = (self.num_timesteps // every + 1) * every
+                self.next_ckpt = _next_multiple(self.num_timesteps, a.checkpoint_every_steps)
 
         def _on_training_end(self) -> None:
             self.bar.close()
@@ -345,6 +342,11 @@ def train_agent(
     atomic_write_json(out / "training.json", summary)
     validation_curves(run)
     return summary
+
+
+def _next_multiple(step: int, every: int) -> int:
+    """The first multiple of ``every`` after ``step`` (when the next validation or checkpoint is due)."""
+    return (step // every + 1) * every
 
 
 def _finished(out: Path, cfg: ExperimentConfig) -> dict[str, Any] | None:

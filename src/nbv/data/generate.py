@@ -261,7 +261,7 @@ def generate_image_sets(
         "poses": cfg.dataset.poses,
         "size_px": cfg.scene.camera.size_px,
         "view": cfg.scene.camera.view,
-        "window_m": cfg.scene.camera.window_m if cfg.scene.camera.view == "hand" else None,
+        "window_m": cfg.scene.camera.window_used_m,
         "chunks": total,
         "poses_per_chunk": poses_per_chunk(cfg, len(names)),
         "seed": cfg.seed,

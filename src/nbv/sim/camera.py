@@ -83,11 +83,11 @@ class Camera:
         self.focal_px = self.size_px / (2.0 * t)  # of the full frame
 
     # ------------------------------------------------------------------ the hand window
-    def window_at(self, centre_world: np.ndarray | None) -> Window:
+    def window_at(self, centre_world: np.ndarray) -> Window:
         """The window a render covers when the held object's frame is at ``centre_world``: the
         full frame in the full view; in the hand view a square of side ``window_m`` at the
         centre's depth, centred on its projection (degenerate behind the camera)."""
-        if not self.hand or centre_world is None:
+        if not self.hand:
             return self.field
         rel = np.asarray(centre_world, dtype=np.float64) - self.eye
         depth = float(rel @ self.forward)

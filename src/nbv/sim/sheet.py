@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from nbv.config import SceneConfig
+from nbv.config import SceneConfig, view_words
 from nbv.errors import ConfigError
 from nbv.objects import make_object_set
 from nbv.sim.scene import Scene, View
@@ -113,12 +113,7 @@ def contact_sheet(
                         ax.set_ylabel(objects.names[row].replace("_", " "), fontsize=7)
         fig.suptitle(
             f"nbv scene: {n} TEOS L1 shapes ({cfg.objects.set}), {size_px} px, "
-            + (
-                f"hand view ({cfg.camera.window_m:g} m window)"
-                if cfg.camera.view == "hand"
-                else "full view"
-            )
-            + f", camera eye {list(cfg.camera.eye_m)}",
+            f"{view_words(cfg.camera.view, cfg.camera.window_used_m)}, camera eye {list(cfg.camera.eye_m)}",
             fontsize=8,
         )
         fig.tight_layout(pad=0.3, rect=(0, 0, 1, 1 - 0.5 / (n * 1.1 + 0.6)))
