@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 from pathlib import Path
@@ -242,6 +243,68 @@ def test_missing_prerequisites_are_clear(tmp_path: Path, capsys):
     open_run(fresh, "quick")  # another config is accepted
 
 
+def test_study_tasks_run_each_stage_after_what_it_reads():
+    from nbv.config import load_config
+    from nbv.study import study_tasks
+
+    tasks = study_tasks(load_config("quick"))
+    names = [t.name for t in tasks]
+    agents = ("agent4", "agent5", "agent4-deployable", "agent5-deployable")
+    assert names == [
+        "classifier objects",
+        "classifier robot",
+        "classifier robot_pre",
+        "classifier_evaluation",
+        *(f"agent {a}" for a in agents),
+        *(f"evaluation {a}" for a in agents),
+    ]
+    needs = {t.name: set(t.needs) for t in tasks}
+    assert needs["classifier robot_pre"] == {"classifier objects"}
+    assert needs["agent agent4-deployable"] == {"classifier objects"}
+    assert needs["agent agent5-deployable"] == {"classifier robot_pre", "agent agent4-deployable"}
+    assert needs["evaluation agent5"] == {"agent agent5"}
+    for i, task in enumerate(tasks):  # one job runs them in list order: a topological order
+        assert set(task.needs) <= set(names[:i])
+
+
+def _study_results(run: Path) -> dict[str, object]:
+    """Everything a study measured, without its timings."""
+    out: dict[str, object] = {
+        "accuracy": json.loads((run / "classifiers" / "accuracy.json").read_text()),
+    }
+    for f in sorted((run / "eval").glob("*/summary.json")):
+        out[str(f.relative_to(run))] = json.loads(f.read_text())
+    for f in sorted((run / "eval").glob("*/*/steps.csv")):
+        out[str(f.relative_to(run))] = f.read_text()
+    for f in sorted((run / "agents").glob("*/validation.csv")):
+        out[str(f.relative_to(run))] = f.read_text()
+    return out
+
+
+def test_reproduce_with_two_jobs_gives_the_same_study(tiny_run: Path, tmp_path: Path):
+    import shutil
+
+    runs = {}
+    for jobs in (1, 2):  # both start from the tiny run's image sets and M(S_objects)
+        runs[jobs] = shutil.copytree(tiny_run, tmp_path / f"jobs{jobs}")
+        assert main(["reproduce", "--run", str(runs[jobs]), "--jobs", str(jobs)]) == 0
+    one, two = _study_results(runs[1]), _study_results(runs[2])
+    assert len(one) > 6 and one.keys() == two.keys()
+    for key in one:
+        assert one[key] == two[key], key
+    wall = json.loads((runs[2] / "wall_time.json").read_text())
+    assert set(wall) == {"reproduce_jobs2"}
+    assert "with --jobs 2" in (runs[2] / "report.md").read_text()
+
+
+def test_reproduce_jobs_must_be_positive(tmp_path: Path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["reproduce", "--preset", "tiny", "--run", str(tmp_path / "r"), "--jobs", "0"])
+    assert exc.value.code == 2
+    assert "--jobs: invalid value '0' (allowed: an integer >= 1)" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()
+
+
 @pytest.mark.slow
 def test_reproduce_tiny_end_to_end(tmp_path: Path):
     assert main(["reproduce", "--preset", "tiny", "--run", str(tmp_path / "r")]) == 0
@@ -374,3 +437,59 @@ def test_image_sets_in_the_hand_view(tmp_path: Path):
                 ys, xs = np.nonzero(mask)
                 assert abs(xs.mean() - 24) < 8 and abs(ys.mean() - 24) < 8
     assert filled["hand"] > 3 * filled["full"]
+
+
+def _fake_stage(cfg: object, run: Path, task: object) -> None:
+    """A stage for the scheduler tests: marks its start and end; ``boom`` fails, ``slow`` waits."""
+    import os
+    import time
+
+    from nbv.errors import DataError
+
+    name = task.arg  # type: ignore[attr-defined]
+    (run / f"{name}.start").write_text(f"{time.time()} {os.getpid()}")
+    if name == "boom":
+        time.sleep(0.5)
+        raise DataError("boom: the stage failed")
+    time.sleep(30.0 if name == "slow" else 0.5)
+    (run / f"{name}.end").write_text(str(time.time()))
+
+
+def test_run_tasks_starts_each_task_after_its_needs_and_two_at_once(tmp_path: Path):
+    from nbv.config import load_config
+    from nbv.study import Task, run_tasks
+
+    tasks = [
+        Task("agent", "a"),
+        Task("agent", "b"),
+        Task("agent", "c", ("agent a",)),
+        Task("evaluation", "d", ("agent c", "agent b", "agent elsewhere")),  # not in the list
+    ]
+    run_tasks(load_config("tiny"), tmp_path, tasks, jobs=2, work=_fake_stage)
+    start = {t.arg: float((tmp_path / f"{t.arg}.start").read_text().split()[0]) for t in tasks}
+    end = {t.arg: float((tmp_path / f"{t.arg}.end").read_text()) for t in tasks}
+    assert start["c"] >= end["a"] and start["d"] >= max(end["b"], end["c"])
+    assert start["b"] < end["a"]  # a and b ran at once
+
+
+def test_a_failing_task_stops_the_others_at_once(tmp_path: Path):
+    import os
+    import time
+
+    from nbv.config import load_config
+    from nbv.errors import DataError
+    from nbv.study import Task, run_tasks
+
+    tasks = [Task("agent", "slow"), Task("agent", "boom"), Task("agent", "never", ("agent boom",))]
+    t0 = time.monotonic()
+    with pytest.raises(DataError, match="boom: the stage failed"):
+        run_tasks(load_config("tiny"), tmp_path, tasks, jobs=2, work=_fake_stage)
+    assert time.monotonic() - t0 < 20  # it did not wait for the 30 s task
+    pid = int((tmp_path / "slow.start").read_text().split()[1])
+    t0 = time.monotonic()
+    while Path(f"/proc/{pid}").exists() and time.monotonic() - t0 < 10:
+        time.sleep(0.05)
+        with contextlib.suppress(ChildProcessError):
+            os.waitpid(pid, os.WNOHANG)
+    assert not Path(f"/proc/{pid}").exists(), "the other worker outlived the failed study"
+    assert not (tmp_path / "slow.end").exists() and not (tmp_path / "never.start").exists()

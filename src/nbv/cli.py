@@ -240,13 +240,14 @@ def cmd_report(args: argparse.Namespace) -> None:
 
 
 def cmd_reproduce(args: argparse.Namespace) -> None:
-    from nbv.study import reproduce
+    from nbv.study import default_jobs, reproduce
 
     args.run = args.run or f"runs/{Path(args.preset).stem}"
     stored = (Path(args.run) / "config.yaml").exists()
     args.config = None
     run, cfg = _run(args, None if stored else args.preset)
-    md, page = reproduce(cfg, run)
+    jobs = args.jobs or default_jobs(cfg)
+    md, page = reproduce(cfg, run, jobs)
     print(f"study finished: {md} and {page}")
 
 
@@ -420,7 +421,24 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--run", default=None, help="run folder (default: runs/<preset>)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument(
+        "--jobs",
+        type=_positive_int,
+        default=0,
+        help="stages run at once, each in its own process, when they do not depend on each "
+        "other (default: one per CPU core / classifier.threads); the results do not depend on it",
+    )
     return parser
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"invalid value {text!r} (allowed: an integer >= 1)")
+    return value
 
 
 def _terminated(signum: int, frame: object) -> None:

@@ -44,6 +44,23 @@ def atomic_open(path: Path | str, mode: str = "wb") -> Iterator[BinaryIO]:
         raise
 
 
+@contextmanager
+def exclusive(path: Path | str) -> Iterator[None]:
+    """Hold an exclusive ``flock`` on ``path`` (created if missing) for the block, so that
+    processes doing a read-modify-write of one shared file (``timings.json`` under ``nbv
+    reproduce --jobs``) lose no update."""
+    import fcntl
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("a") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
 def atomic_write_bytes(path: Path | str, data: bytes) -> None:
     with atomic_open(path, "wb") as fh:
         fh.write(data)

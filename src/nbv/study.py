@@ -6,8 +6,10 @@ The CLI calls exactly one of these per command; ``reproduce`` calls them in orde
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -29,14 +31,16 @@ def log(msg: str) -> None:
     print(msg, flush=True)
 
 
-def record_time(run: Path, stage: str, seconds: float) -> None:
-    """Add this call's wall time to ``timings.json`` (summed over resumed calls)."""
-    path = run / "timings.json"
-    from nbv.io import read_json
+def record_time(run: Path, stage: str, seconds: float, file: str = "timings.json") -> None:
+    """Add this call's wall time to ``timings.json`` (summed over resumed calls). Stages that run
+    at once (``nbv reproduce --jobs``) update it under a lock."""
+    from nbv.io import exclusive, read_json
 
-    data: dict[str, Any] = read_json(path, "stage timings") if path.exists() else {}
-    data[stage] = round(float(data.get(stage, 0.0)) + seconds, 2)
-    atomic_write_json(path, data)
+    path = run / file
+    with exclusive(run / ".timings.lock"):
+        data: dict[str, Any] = read_json(path, "stage timings") if path.exists() else {}
+        data[stage] = round(float(data.get(stage, 0.0)) + seconds, 2)
+        atomic_write_json(path, data)
 
 
 # ----------------------------------------------------------------------------- image sets
@@ -451,23 +455,135 @@ def write_report(run: Path, seeds: list[Path] | None = None) -> tuple[Path, Path
     return _write(run, seeds)
 
 
-def reproduce(cfg: ExperimentConfig, run: Path) -> tuple[Path, Path]:
+@dataclass(frozen=True)
+class Task:
+    """One resumable stage of ``nbv reproduce`` after the image sets: ``kind`` is the stage,
+    ``arg`` its model or agent folder, ``needs`` the names of the tasks it reads from."""
+
+    kind: Literal["classifier", "classifier_evaluation", "agent", "evaluation"]
+    arg: str = ""
+    needs: tuple[str, ...] = ()
+
+    @property
+    def name(self) -> str:
+        return f"{self.kind} {self.arg}".strip()
+
+
+def study_tasks(cfg: ExperimentConfig) -> list[Task]:
+    """The study after the image sets, in the order one job runs it: the three classifiers, their
+    evaluation, the agents, then each agent's evaluation with the baselines. ``needs`` is what
+    each stage reads: a classifier (M_pre starts from M(S_objects)), an agent (agent5 starts
+    from agent4), so stages without a path between them may run at once."""
+    tasks = [
+        Task("classifier", m, ("classifier objects",) if m == "robot_pre" else ())
+        for m in MODEL_TRAIN_SET
+    ]
+    tasks.append(Task("classifier_evaluation", "", tuple(t.name for t in tasks)))
+    names = {agent: agent_config(cfg, agent) for agent in cfg.reproduce.agents}
+    trained = {name for name, _ in names.values()}
+    for name, acfg in names.values():
+        needs = [f"classifier {acfg.env.classifier}"]
+        if acfg.agent.init_from in trained:
+            needs.append(f"agent {acfg.agent.init_from}")
+        tasks.append(Task("agent", name, tuple(needs)))
+    tasks += [Task("evaluation", name, (f"agent {name}",)) for name, _ in names.values()]
+    return tasks
+
+
+def run_task(cfg: ExperimentConfig, run: Path, task: Task) -> None:
+    """Run one stage (in this process or in a ``--jobs`` worker)."""
+    if task.kind == "classifier":
+        log(f"[reproduce] classifier {MODEL_LABELS[task.arg]}")
+        train_model(cfg, run, task.arg)
+    elif task.kind == "classifier_evaluation":
+        log("[reproduce] classifier evaluation")
+        evaluate_classifiers(cfg, run)
+    elif task.kind == "agent":  # arg: the agent's folder name, which agent_config maps to itself
+        log(f"[reproduce] agent {task.arg}")
+        train_agent(cfg, run, task.arg)
+    else:
+        log(f"[reproduce] evaluation of {task.arg} and the baselines")
+        evaluate_agent(cfg, run, task.arg)
+
+
+def default_jobs(cfg: ExperimentConfig) -> int:
+    """One job per usable CPU core for the classifiers' torch threads (the agents and the
+    evaluation use one core each)."""
+    import os
+
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    threads = cfg.classifier.threads or (cores or 1)
+    return max(1, (cores or 1) // threads)
+
+
+def run_tasks(
+    cfg: ExperimentConfig,
+    run: Path,
+    tasks: list[Task],
+    jobs: int,
+    work: Callable[[ExperimentConfig, Path, Task], None] = run_task,
+) -> None:
+    """Run ``tasks`` with up to ``jobs`` at once, each as soon as what it needs is done, in list
+    order among those ready. One job runs them in list order in this process. Every stage is
+    seeded from the config alone, so the results do not depend on ``jobs`` (tested). An error,
+    Ctrl-C or SIGTERM stops the other workers at once; every stage resumes on the next call.
+    ``work`` runs one task (a module-level function, so that workers can import it)."""
+    if jobs <= 1:
+        for task in tasks:
+            work(cfg, run, task)
+        return
+    import multiprocessing
+    from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+
+    known = {t.name for t in tasks}
+    pending = list(tasks)
+    done: set[str] = set()
+    running: dict[Future[None], Task] = {}
+    # spawn, not fork: the parent has torch's thread pools; the workers are not daemons, so an
+    # agent with agent.n_envs > 1 can start its own environment processes
+    pool = ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"))
+    try:
+        while pending or running:
+            for task in [t for t in pending if all(n in done or n not in known for n in t.needs)]:
+                if len(running) >= jobs:
+                    break
+                pending.remove(task)
+                running[pool.submit(work, cfg, run, task)] = task
+            if not running:
+                raise ValueError(f"tasks wait for each other: {[t.name for t in pending]}")
+            finished, _ = wait(running, timeout=1.0, return_when=FIRST_COMPLETED)
+            for future in finished:
+                task = running.pop(future)
+                future.result()  # a stage's error is raised here, with its own message
+                done.add(task.name)
+    except BaseException:
+        _stop_workers(pool)
+        raise
+    pool.shutdown()
+
+
+def _stop_workers(pool: Any) -> None:
+    """Kill a process pool's workers now (Python 3.14 has ``terminate_workers``; before it, the
+    executor's process table is the only handle on them)."""
+    processes = list((getattr(pool, "_processes", None) or {}).values())  # shutdown clears it
+    for process in processes:
+        process.terminate()
+    pool.shutdown(wait=False, cancel_futures=True)
+    for process in processes:
+        process.join(5)
+
+
+def reproduce(cfg: ExperimentConfig, run: Path, jobs: int = 1) -> tuple[Path, Path]:
     """The whole study in one resumable run folder: image sets -> the three classifiers ->
     their evaluation -> the agents -> evaluation with baselines -> report. Each stage resumes
-    where it stopped, so the same command after a crash finishes the study."""
+    where it stopped, so the same command after a crash finishes the study. With ``jobs`` > 1
+    the stages that do not depend on each other run at once (:func:`run_tasks`)."""
     t0 = time.perf_counter()
     log(f"[reproduce] preset {cfg.name}: image sets")
     generate_dataset(cfg, run)
-    for model in MODEL_TRAIN_SET:
-        log(f"[reproduce] classifier {MODEL_LABELS[model]}")
-        train_model(cfg, run, model)
-    evaluate_classifiers(cfg, run)
-    for agent in cfg.reproduce.agents:
-        log(f"[reproduce] agent {agent}")
-        train_agent(cfg, run, agent)
-    for agent in cfg.reproduce.agents:
-        log(f"[reproduce] evaluation of {agent} and the baselines")
-        evaluate_agent(cfg, run, agent)
+    run_tasks(cfg, run, study_tasks(cfg), jobs)
+    seconds = time.perf_counter() - t0
+    record_time(run, f"reproduce_jobs{jobs}", seconds, file="wall_time.json")
     paths = write_report(run)
-    log(f"[reproduce] done in {time.perf_counter() - t0:.0f} s (this call)")
+    log(f"[reproduce] done in {seconds:.0f} s (this call, jobs {jobs})")
     return paths

@@ -173,7 +173,16 @@ def build_markdown(run: Path, seeds: list[Path] | None = None) -> str:
         out += ["| stage | seconds |", "|---|---|"] + [
             f"| {k} | {v:.1f} |" for k, v in timings.items()
         ]
-        out += [f"| **total** | **{sum(timings.values()):.1f}** |", ""]
+        out += [f"| **sum of stages** | **{sum(timings.values()):.1f}** |", ""]
+    walls = _load(run / "wall_time.json") or {}
+    if walls:  # per `--jobs` value: stages run at once with jobs > 1, so the sum exceeds the wall
+        out += [
+            "`nbv reproduce` wall time (s, summed over its calls): "
+            + ", ".join(
+                f"{v:.1f} with --jobs {k.removeprefix('reproduce_jobs')}" for k, v in walls.items()
+            ),
+            "",
+        ]
     mach = machine()
     out += ["## 5. Machine", "", *[f"- {k}: {v}" for k, v in mach.items()], ""]
     return "\n".join(out) + "\n"
