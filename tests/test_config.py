@@ -23,6 +23,7 @@ def test_every_preset_loads():
         "agent4",
         "agent5",
         "paper_camera",
+        "standard",
     ):
         assert required in names
     for name in names:
@@ -232,3 +233,4 @@ def test_reproduce_agent_names_follow_the_folder_naming_rule():
     assert name == "agent5-deployable" and acfg.agent.init_from == "agent4-deployable"
     with pytest.raises(ConfigError, match="must come before it"):
         load_config("tiny", ["reproduce.agents=[agent5-deployable, agent4-deployable]"])
+

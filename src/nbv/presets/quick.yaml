@@ -1,27 +1,27 @@
 # The README's main job: the whole study at reduced scale on a 2-core laptop (budget ~20 min).
-# Labelled "quick" in every output: 200 poses per class (paper 2000), 64 px images (paper 224), a
-# half-width BasicNet, short training, 12k SAC steps per agent (paper 900k), few evaluation
+# Labelled "quick" in every output: 400 poses per class (paper 2000), 48 px images (paper 224), a
+# half-width BasicNet, 8 epochs (paper 200), 8k SAC steps per agent (paper 900k), few evaluation
 # episodes. docs/CLASSIFIER.md has the accuracy-vs-resolution-vs-time table behind the choice.
 # The hand view: the camera renders only a 0.25 m window around the held object (docs/SCENE.md),
-# so the 64 px image shows the object, not the room (the full frame gave it ~12 px).
+# so the 48 px image shows the object, not the room (the full frame gave it ~12 px).
 name: quick
 scene:
   camera:
-    size_px: 64
+    size_px: 48
     view: hand
     window_m: 0.25
 dataset:
-  poses: 200
+  poses: 400
   chunk_size: 512
 classifier:
   width: 0.5
-  epochs: 15
+  epochs: 8
   batch_size: 64
-  lr_step_epochs: 8
+  lr_step_epochs: 4
   patience: 0  # no early stopping: the first epochs' validation accuracy is too noisy (docs/CLASSIFIER.md)
-  finetune_epochs: 10
+  finetune_epochs: 5
 agent:
-  total_steps: 12000
+  total_steps: 8000
   learning_starts: 1000
   buffer_size: 50000
   val_every_steps: 2000

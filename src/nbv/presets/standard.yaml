@@ -1,0 +1,31 @@
+# The study at a scale whose results mean something, in about an hour on a 2-core machine with
+# `nbv reproduce --jobs 2` (docs/RESULTS.md has its time and numbers), so that three seeds fit
+# in an afternoon. Labelled "standard" in every output: the hand view as in quick, at 64 px;
+# 800 poses per class (paper 2000), a half-width BasicNet for 10 epochs (paper 200), 50k SAC
+# steps per agent (paper 900k), 10 evaluation start poses per object (paper 1000).
+name: standard
+scene:
+  camera:
+    size_px: 64
+    view: hand
+    window_m: 0.25
+dataset:
+  poses: 800
+  chunk_size: 512
+classifier:
+  width: 0.5
+  epochs: 10
+  batch_size: 64
+  lr_step_epochs: 5
+  patience: 0  # no early stopping: the first epochs' validation accuracy is too noisy (docs/CLASSIFIER.md)
+  finetune_epochs: 6
+agent:
+  total_steps: 50000
+  learning_starts: 1000
+  buffer_size: 100000
+  val_every_steps: 5000
+  val_episodes_per_object: 2
+  checkpoint_every_steps: 5000
+eval:
+  episodes_per_object: 10
+  greedy_candidates: 4
