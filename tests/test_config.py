@@ -234,3 +234,30 @@ def test_reproduce_agent_names_follow_the_folder_naming_rule():
     with pytest.raises(ConfigError, match="must come before it"):
         load_config("tiny", ["reproduce.agents=[agent5-deployable, agent4-deployable]"])
 
+
+def test_the_paper_preset_trains_with_the_papers_settings():
+    from nbv import paper
+
+    cfg = load_config("paper")
+    for key, value in paper.SAC._asdict().items():
+        if hasattr(cfg.agent, key):
+            assert getattr(cfg.agent, key) == value, key
+    for key, value in paper.CLASSIFIER._asdict().items():
+        assert getattr(cfg.classifier, key) == value, key
+    assert cfg.dataset.poses == paper.POSES_PER_CLASS
+    assert cfg.eval.episodes_per_object == paper.EVAL_EPISODES_PER_OBJECT
+
+
+def test_the_papers_numbers_have_one_owner_and_no_import_circle():
+    import ast
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, nbv.paper, nbv.evaluate.report; "
+        "print(sorted(m for m in sys.modules if m.startswith('nbv')))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    loaded = ast.literal_eval(out.stdout)
+    assert "nbv.study" not in loaded  # the report no longer reaches into the study
+    assert set(loaded) >= {"nbv.paper", "nbv.evaluate.report"}

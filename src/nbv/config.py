@@ -20,6 +20,7 @@ from typing import Any, Literal, Union, get_args, get_origin, get_type_hints
 
 import yaml
 
+from nbv import paper
 from nbv.errors import ConfigError
 
 PRESET_DIR = Path(__file__).parent / "presets"
@@ -151,7 +152,7 @@ class DatasetConfig:
     """The image sets S_objects and S_robot."""
 
     poses: int = _f(
-        2000,
+        paper.POSES_PER_CLASS,
         "random poses per class (the same poses for every class and both sets)",
         lo=10,
         hi=1_000_000,
@@ -171,22 +172,31 @@ class DatasetConfig:
 
 @dataclass(frozen=True)
 class ClassifierConfig:
-    """BasicNet and its training recipe (paper: Adam 1e-3, wd 1e-4, batch 32, lr/10 every 30)."""
+    """BasicNet and its training recipe (defaults: the released code's, ``nbv.paper.CLASSIFIER``)."""
 
     head: Literal["paper", "code"] = _f(
         "paper",
         "paper = global average pool + Linear(128 -> n); code = the released 6272-feature head",
     )
     width: float = _f(1.0, "channel multiplier (1.0 = the paper's 32/64/128/128)", lo=0.05, hi=4.0)
-    epochs: int = _f(200, "maximum epochs", lo=1)
-    batch_size: int = _f(32, "training batch size", lo=1)
-    lr: float = _f(1e-3, "Adam learning rate", lo=0.0)
-    weight_decay: float = _f(1e-4, "Adam weight decay", lo=0.0)
+    epochs: int = _f(paper.CLASSIFIER.epochs, "maximum epochs", lo=1)
+    batch_size: int = _f(paper.CLASSIFIER.batch_size, "training batch size", lo=1)
+    lr: float = _f(paper.CLASSIFIER.lr, "Adam learning rate", lo=0.0)
+    weight_decay: float = _f(paper.CLASSIFIER.weight_decay, "Adam weight decay", lo=0.0)
     lr_step_epochs: int = _f(
-        30, "divide the learning rate by lr_gamma every this many epochs", lo=1
+        paper.CLASSIFIER.lr_step_epochs,
+        "divide the learning rate by lr_gamma every this many epochs",
+        lo=1,
     )
-    lr_gamma: float = _f(0.1, "learning-rate factor at each step", lo=0.0, hi=1.0)
-    rotation_deg: float = _f(45.0, "random rotation augmentation (+- degrees)", lo=0.0, hi=180.0)
+    lr_gamma: float = _f(
+        paper.CLASSIFIER.lr_gamma, "learning-rate factor at each step", lo=0.0, hi=1.0
+    )
+    rotation_deg: float = _f(
+        paper.CLASSIFIER.rotation_deg,
+        "random rotation augmentation (+- degrees)",
+        lo=0.0,
+        hi=180.0,
+    )
     hflip: bool = _f(
         False,
         "random horizontal flip (off: a flip turns an object into its mirror image, and several "
@@ -266,19 +276,25 @@ class EnvConfig:
 class AgentConfig:
     """Soft Actor-Critic (stable-baselines3) with the paper's settings as defaults."""
 
-    total_steps: int = _f(900_000, "environment steps", lo=1, hi=1_000_000_000)
-    batch_size: int = _f(256, "SAC batch size", lo=1)
-    tau: float = _f(0.005, "target smoothing", lo=0.0, hi=1.0)
-    gamma: float = _f(0.99, "discount", lo=0.0, hi=1.0)
-    lr: float = _f(3e-4, "learning rate", lo=0.0)
-    buffer_size: int = _f(1_000_000, "replay buffer size", lo=1, hi=10_000_000)
-    learning_starts: int = _f(-1, "steps before learning (-1 = 1000 x number of classes)", lo=-1)
-    train_freq: int = _f(1, "update every N steps", lo=1)
-    gradient_steps: int = _f(1, "gradient steps per update", lo=1)
-    target_update_interval: int = _f(1, "target network update interval", lo=1)
+    total_steps: int = _f(paper.SAC.total_steps, "environment steps", lo=1, hi=1_000_000_000)
+    batch_size: int = _f(paper.SAC.batch_size, "SAC batch size", lo=1)
+    tau: float = _f(paper.SAC.tau, "target smoothing", lo=0.0, hi=1.0)
+    gamma: float = _f(paper.SAC.gamma, "discount", lo=0.0, hi=1.0)
+    lr: float = _f(paper.SAC.lr, "learning rate", lo=0.0)
+    buffer_size: int = _f(paper.SAC.buffer_size, "replay buffer size", lo=1, hi=10_000_000)
+    learning_starts: int = _f(
+        -1,
+        f"steps before learning (-1 = {paper.SAC.learning_starts_per_class} x number of classes)",
+        lo=-1,
+    )
+    train_freq: int = _f(paper.SAC.train_freq, "update every N steps", lo=1)
+    gradient_steps: int = _f(paper.SAC.gradient_steps, "gradient steps per update", lo=1)
+    target_update_interval: int = _f(
+        paper.SAC.target_update_interval, "target network update interval", lo=1
+    )
     ent_coef: str = _f("auto", "entropy coefficient: auto | a number")
     target_entropy: str = _f("auto", "target entropy: auto | a number")
-    net_arch: tuple[int, ...] = _f((64, 64), "MLP hidden sizes (paper: [64, 64])")
+    net_arch: tuple[int, ...] = _f(paper.SAC.net_arch, "MLP hidden sizes")
     n_envs: int = _f(1, "parallel environments (subprocesses when > 1)", lo=1)
     vec_env: Literal["auto", "subprocess", "batched"] = _f(
         "auto",
@@ -287,10 +303,16 @@ class AgentConfig:
         "the classifier runs on CUDA",
     )
     init_from: str = _f("", "start from this agent's best weights (agent5: agent4)")
-    val_every_steps: int = _f(18_000, "validation interval (steps)", lo=1)
-    val_episodes_per_object: int = _f(5, "validation episodes per object", lo=1, hi=10_000)
-    val_steps: int = _f(10, "deterministic steps per validation episode", lo=1)
-    checkpoint_every_steps: int = _f(18_000, "checkpoint (with replay buffer) interval", lo=1)
+    val_every_steps: int = _f(paper.SAC.val_every_steps, "validation interval (steps)", lo=1)
+    val_episodes_per_object: int = _f(
+        paper.SAC.val_episodes_per_object, "validation episodes per object", lo=1, hi=10_000
+    )
+    val_steps: int = _f(paper.SAC.val_steps, "deterministic steps per validation episode", lo=1)
+    checkpoint_every_steps: int = _f(
+        paper.SAC.val_every_steps,
+        "checkpoint (with replay buffer) interval (default: the validation interval)",
+        lo=1,
+    )
     device: str = _f("auto", "auto | cpu | cuda")
 
 
@@ -299,7 +321,7 @@ class EvalConfig:
     """Evaluation of policies and baselines on the same saved start poses."""
 
     episodes_per_object: int = _f(
-        1000, "random start poses per object (paper 1000)", lo=1, hi=100_000
+        paper.EVAL_EPISODES_PER_OBJECT, "random start poses per object", lo=1, hi=100_000
     )
     steps: int = _f(10, "actions per episode", lo=1)
     policies: tuple[str, ...] = _f(

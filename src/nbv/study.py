@@ -13,17 +13,12 @@ from typing import Any, Literal
 
 import numpy as np
 
+from nbv import paper
 from nbv.config import ExperimentConfig, agent_folder_name, view_words, with_overrides
 from nbv.errors import ConfigError, DataError
 from nbv.io import atomic_write_csv, atomic_write_json, atomic_write_text
+from nbv.paper import MODEL_LABELS
 
-#: Paper Table I (accuracy %, rows: model, columns: test set).
-PAPER_ACCURACY = {
-    "objects": {"objects": 68.39, "robot": 6.22},
-    "robot": {"objects": 27.94, "robot": 31.33},
-    "robot_pre": {"objects": 21.28, "robot": 55.11},
-}
-MODEL_LABELS = {"objects": "M(S_objects)", "robot": "M(S_robot)", "robot_pre": "M_pre(S_robot)"}
 MODEL_TRAIN_SET = {"objects": "objects", "robot": "robot", "robot_pre": "robot"}
 
 
@@ -170,7 +165,7 @@ def evaluate_classifiers(cfg: ExperimentConfig, run: Path) -> dict[str, Any]:
                     )
                 ),
                 "n_test": int(len(y)),
-                "paper": PAPER_ACCURACY[model][set_name],
+                "paper": paper.ACCURACY[model][set_name],
             }
         results["models"][model] = entry
     if not results["models"]:

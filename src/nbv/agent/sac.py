@@ -21,6 +21,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from nbv import paper
 from nbv.config import ExperimentConfig, save_config
 from nbv.errors import ConfigError, DataError
 from nbv.io import (
@@ -40,7 +41,11 @@ def agent_dir(run: Path, name: str) -> Path:
 
 def learning_starts(cfg: ExperimentConfig, n_classes: int) -> int:
     """Paper/code: 1000 x number of classes unless set."""
-    return cfg.agent.learning_starts if cfg.agent.learning_starts >= 0 else 1000 * n_classes
+    return (
+        cfg.agent.learning_starts
+        if cfg.agent.learning_starts >= 0
+        else paper.SAC.learning_starts_per_class * n_classes
+    )
 
 
 def make_env_fn(

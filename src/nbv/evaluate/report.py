@@ -12,19 +12,9 @@ from typing import Any
 
 import numpy as np
 
+from nbv import paper
 from nbv.io import atomic_write_text
-
-#: The paper's evaluation of agent 5 (robot mode, M_pre(S_robot), 10 steps), true-class confidence.
-PAPER_EVAL = {
-    "start": 0.53,
-    "first": 0.64,
-    "first_change": 0.11,
-    "best": 0.72,
-    "best_change": 0.19,
-    "steps_to_best": 4.28,
-}
-PAPER_ACCURACY_BEST = 96.33
-PAPER_ACCURACY_SINGLE = 55.11
+from nbv.paper import MODEL_LABELS
 
 
 def machine() -> dict[str, Any]:
@@ -125,8 +115,6 @@ def build_markdown(run: Path, seeds: list[Path] | None = None) -> str:
                         out.append(f"![{model} on {s}: {kind}]({p.relative_to(run)})")
         out.append("")
     else:
-        from nbv.study import MODEL_LABELS, PAPER_ACCURACY
-
         out += [
             "No classifier evaluated yet (`nbv classifier evaluate`); the paper's accuracy (%):",
             "",
@@ -135,7 +123,7 @@ def build_markdown(run: Path, seeds: list[Path] | None = None) -> str:
         ]
         out += [
             f"| {MODEL_LABELS[m]} | {v['objects']:.2f} | {v['robot']:.2f} |"
-            for m, v in PAPER_ACCURACY.items()
+            for m, v in paper.ACCURACY.items()
         ]
         out.append("")
 
@@ -152,7 +140,7 @@ def build_markdown(run: Path, seeds: list[Path] | None = None) -> str:
                 f"| {t['agent']} | {t['classifier']} | {t['mode']} | {t['steps_per_episode']} | {t['observation']} | "
                 f"{t['steps']} | {t['steps_per_second_this_call']} | {t['final_validation_mean_cdiff']:+.3f} / {t['best_validation_mean_cdiff']:+.3f} |"
             )
-        out += ["", "The paper trained each agent for 900,000 steps.", ""]
+        out += ["", f"The paper trained each agent for {paper.SAC.total_steps:,} steps.", ""]
         if (run / "agents" / "validation.png").exists():
             out += ["![validation curves](agents/validation.png)", ""]
     else:
@@ -277,7 +265,7 @@ def agent_section(run: Path, s: dict[str, Any]) -> list[str]:
             "|---|---|---|---|---|",
         ]
         if paper_agent:
-            p = PAPER_EVAL
+            p = paper.EVAL
             out.append(
                 f"| paper, agent 5, true-class confidence | {p['start']:.2f} | {p['first']:.2f} (+{p['first_change']:.2f}) | "
                 f"{p['best']:.2f} (+{p['best_change']:.2f}) | {p['steps_to_best']:.2f} |"
@@ -298,10 +286,12 @@ def agent_section(run: Path, s: dict[str, Any]) -> list[str]:
             ),
             "",
             f"Best-pose accuracy (pose chosen with the label, an oracle): ours {_pct(m['accuracy_best_pose_oracle'])} %"
-            + (f" (paper, agent 5: {PAPER_ACCURACY_BEST} %)" if paper_agent else "")
+            + (f" (paper, agent 5: {paper.ACCURACY_BEST_POSE} %)" if paper_agent else "")
             + f"; a single start view: ours {_pct(m['accuracy_start_view'])} %"
             + (
-                f" (paper, single random views: {PAPER_ACCURACY_SINGLE} %)." if paper_agent else "."
+                f" (paper, single random views: {paper.ACCURACY_SINGLE_VIEW} %)."
+                if paper_agent
+                else "."
             ),
             "",
         ]
