@@ -179,7 +179,8 @@ def cmd_dataset_export_png(args: argparse.Namespace) -> None:
 
 
 def cmd_classifier_train(args: argparse.Namespace) -> None:
-    from nbv.study import MODEL_LABELS, classifier_dir, train_model
+    from nbv.paper import MODEL_LABELS
+    from nbv.study import classifier_dir, train_model
 
     run, cfg = _run(args)
     for model in args.model:
