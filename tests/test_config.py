@@ -261,3 +261,27 @@ def test_the_papers_numbers_have_one_owner_and_no_import_circle():
     loaded = ast.literal_eval(out.stdout)
     assert "nbv.study" not in loaded  # the report no longer reaches into the study
     assert set(loaded) >= {"nbv.paper", "nbv.evaluate.report"}
+
+
+def test_every_command_takes_the_same_config_flags():
+    import argparse
+
+    from nbv.cli import build_parser
+
+    def leaves(p: argparse.ArgumentParser, path: tuple[str, ...] = ()):  # type: ignore[no-untyped-def]
+        subs = [a for a in p._actions if isinstance(a, argparse._SubParsersAction)]
+        if not subs:
+            yield " ".join(path), p
+            return
+        for name, sub in subs[0].choices.items():
+            yield from leaves(sub, (*path, name))
+
+    for name, p in leaves(build_parser()):
+        if name == "config keys":  # lists every key of the schema: no config to pick
+            continue
+        flags = {o: a.dest for a in p._actions for o in a.option_strings}
+        assert flags.get("--config") == "config", name
+        assert flags.get("--set") == "overrides", name  # --set is always KEY=VALUE
+        for text in p.format_help().split("options:")[1].splitlines():
+            # measured numbers belong in docs/, where they can be dated and kept up to date
+            assert not any(u in text for u in (" ms ", " ms)", "steps/s", " s/epoch")), (name, text)

@@ -292,7 +292,29 @@ def test_reproduce_with_two_jobs_gives_the_same_study(tiny_run: Path, tmp_path: 
     assert len(one) > 6 and one.keys() == two.keys()
     for key in one:
         assert one[key] == two[key], key
-    wall = json.loads((runs[2] / "wall_time.json").read_text())
+    from nbv.run import RunLayout
+
+    layout = RunLayout(runs[2])  # the layout names what the study wrote
+    for path in (
+        layout.accuracy_json,
+        layout.classifier("robot_pre").best,
+        layout.classifier("objects").test_file("robot", "umap"),
+        layout.classifier("robot").test_file("objects", "confusion", "csv"),
+        layout.agent("agent4").best,
+        layout.agent("agent4-deployable").validation,
+        layout.agent("agent4").training,
+        layout.validation_starts("objects"),
+        layout.validation_figure,
+        layout.evaluation("agent4").summary,
+        layout.evaluation("agent4-deployable").metrics("random"),
+        layout.evaluation("agent4").steps("agent"),
+        layout.eval_starts("objects"),
+        layout.report_md,
+        layout.report_html,
+    ):
+        assert path.exists(), path
+    assert [a.dir.name for a in layout.all_agents()] == ["agent4", "agent4-deployable"]
+    wall = json.loads(layout.wall_time.read_text())
     assert set(wall) == {"reproduce_jobs2"}
     assert "with --jobs 2" in (runs[2] / "report.md").read_text()
 

@@ -469,7 +469,7 @@ def test_cli_scene_grid(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> N
 
 def test_cli_objects_export(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     rc, stdout, _ = run_cli(
-        ["objects", "export", "--set", "objects", "--out", str(tmp_path)], capsys
+        ["objects", "export", "--objects", "objects", "--out", str(tmp_path)], capsys
     )
     assert rc == 0 and "18" in stdout
     assert sorted(f.name for f in tmp_path.iterdir()) == [
@@ -489,7 +489,8 @@ BAD_INPUTS = {
     "camera up along direction": ["scene", "render", "--config", "tiny", "--random", "1", "--set", "scene.camera.up=[1,0,0]", "--out", "OUT.png"],
     "grid without poses": ["scene", "grid", "--poses", "0", "--out", "OUT.png"],
     "grid image too small": ["scene", "grid", "--size", "4", "--out", "OUT.png"],
-    "unknown object set": ["objects", "export", "--set", "nonsense", "--out", "OUT"],
+    "unknown object set": ["objects", "export", "--objects", "nonsense", "--out", "OUT"],
+    "object set under --set": ["objects", "export", "--set", "objects", "--out", "OUT"],
 }  # fmt: skip
 
 

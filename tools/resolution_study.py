@@ -152,13 +152,13 @@ def top_confusions(cm: Any, names: list[str], k: int = 5) -> list[dict[str, Any]
 def ensure_dataset(
     root: Path, size: int, base: list[str], results: dict[str, Any]
 ) -> tuple[Path, dict[str, Any]]:
-    from nbv.run import open_run
+    from nbv.run import RunLayout, open_run
 
     run = root / f"data_s{size}"
     # An existing run keeps its own config (the quick preset may have changed since).
-    given = [] if (run / "config.yaml").exists() else [f"scene.camera.size_px={size}", *base]
+    given = [] if RunLayout(run).config.exists() else [f"scene.camera.size_px={size}", *base]
     run, cfg = open_run(run, "quick" if given else None, given)
-    manifest_path = run / "images" / "manifest.json"
+    manifest_path = RunLayout(run).manifest
     entry = results["datasets"].get(str(size))
     if entry is None or not manifest_path.exists():
         print(f"== image sets at {size} px -> {run}", flush=True)
@@ -167,7 +167,7 @@ def ensure_dataset(
         nbv = Path(sys.executable).with_name("nbv")
         subprocess.run([str(nbv), "dataset", "generate", "--run", str(run)], check=True)
         manifest = json.loads(manifest_path.read_text())
-        timings = json.loads((run / "timings.json").read_text())
+        timings = json.loads(RunLayout(run).timings.read_text())
         entry = {
             "run": str(run.relative_to(ROOT)) if run.is_relative_to(ROOT) else str(run),
             "seconds": timings["dataset"],
@@ -194,17 +194,17 @@ def run_cell(
     from nbv.classifier import Predictor, agreement
     from nbv.classifier.metrics import accuracy, confusion_matrix, per_class_accuracy
     from nbv.data.generate import load_image_set
-    from nbv.run import open_run
-    from nbv.study import MODEL_TRAIN_SET, classifier_dir, train_model
+    from nbv.run import RunLayout, open_run
+    from nbv.study import MODEL_TRAIN_SET, train_model
 
     overrides = [f"scene.camera.size_px={size}", f"classifier.width={width}", *recipe]
     key = cell_key(size, width, int(recipe_value(recipe, "classifier.epochs")))
     run = root / key
-    given = [] if (run / "config.yaml").exists() else overrides
+    given = [] if RunLayout(run).config.exists() else overrides
     run, cfg = open_run(run, "quick" if given else None, given)
-    link = run / "images"
+    link = RunLayout(run).images
     if not link.exists():
-        link.symlink_to(os.path.relpath(data_run / "images", run))
+        link.symlink_to(os.path.relpath(RunLayout(data_run).images, run))
     sets = {s: load_image_set(run, s, cfg) for s in ("objects", "robot")}
     cell: dict[str, Any] = {
         "size_px": size,
@@ -224,7 +224,7 @@ def run_cell(
         t0 = time.perf_counter()
         result = train_model(cfg, run, model)
         wall = time.perf_counter() - t0
-        ckpt = classifier_dir(run, model) / "best.pt"
+        ckpt = RunLayout(run).classifier(model).best
         torch.set_num_threads(threads)
         ref = Predictor.from_checkpoint(ckpt, device="cpu", fast="fp32", threads=threads)
         fast = Predictor.from_checkpoint(ckpt, device="cpu", fast="auto", threads=threads)

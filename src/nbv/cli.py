@@ -69,7 +69,7 @@ def cmd_objects_export(args: argparse.Namespace) -> None:
 
     cfg = _load(args)
     objects = make_object_set(
-        args.set, frame=cfg.scene.objects.frame, mesh_scale=cfg.scene.objects.mesh_scale
+        args.objects, frame=cfg.scene.objects.frame, mesh_scale=cfg.scene.objects.mesh_scale
     )
     paths = export_object_set(objects, Path(args.out))
     print(f"wrote {len(paths)} STL files (metres) to {args.out}")
@@ -145,10 +145,10 @@ def cmd_scene_grid(args: argparse.Namespace) -> None:
 def _run(args: argparse.Namespace, config: str | None = None):  # type: ignore[no-untyped-def]
     """Open the run folder; a new one is remembered so that :func:`main` can undo it when the
     command fails before writing anything else."""
-    from nbv.run import RunLock, open_run
+    from nbv.run import RunLayout, RunLock, open_run
 
     run = Path(args.run)
-    if not (run / "config.yaml").exists():
+    if not RunLayout(run).config.exists():
         args.new_run = (run, run.exists())
     # locked before open_run may write its config (released by main() when the command ends)
     args.lock = RunLock(run) if run.is_dir() else None
@@ -158,6 +158,7 @@ def _run(args: argparse.Namespace, config: str | None = None):  # type: ignore[n
 
 
 def cmd_dataset_generate(args: argparse.Namespace) -> None:
+    from nbv.run import RunLayout
     from nbv.study import generate_dataset
 
     run, cfg = _run(args)
@@ -165,7 +166,7 @@ def cmd_dataset_generate(args: argparse.Namespace) -> None:
     r = m["resampled"]
     print(
         f"image sets {', '.join(m['sets'])}: {m['poses']} poses x {len(m['class_names'])} classes at "
-        f"{m['size_px']} px in {run / 'images'} (resampled: {r['unreachable']} unreachable, "
+        f"{m['size_px']} px in {RunLayout(run).images} (resampled: {r['unreachable']} unreachable, "
         f"{r['out_of_view']} out of view, {r['occluded']} occluded)"
     )
 
@@ -180,28 +181,31 @@ def cmd_dataset_export_png(args: argparse.Namespace) -> None:
 
 def cmd_classifier_train(args: argparse.Namespace) -> None:
     from nbv.paper import MODEL_LABELS
-    from nbv.study import classifier_dir, train_model
+    from nbv.run import RunLayout
+    from nbv.study import train_model
 
     run, cfg = _run(args)
     for model in args.model:
         res = train_model(cfg, run, model)
         print(
             f"{MODEL_LABELS[model]}: best validation accuracy {100 * res.best_val_accuracy:.2f} % "
-            f"(epoch {res.best_epoch}) -> {classifier_dir(run, model) / 'best.pt'}"
+            f"(epoch {res.best_epoch}) -> {RunLayout(run).classifier(model).best}"
         )
 
 
 def cmd_classifier_evaluate(args: argparse.Namespace) -> None:
+    from nbv.run import RunLayout
     from nbv.study import evaluate_classifiers
 
     run, cfg = _run(args)
     evaluate_classifiers(cfg, run)
-    print((run / "classifiers" / "accuracy.md").read_text(), end="")
-    print(f"tables, confusion matrices and UMAP figures in {run / 'classifiers'}")
+    layout = RunLayout(run)
+    print(layout.accuracy_md.read_text(), end="")
+    print(f"tables, confusion matrices and UMAP figures in {layout.classifiers}")
 
 
 def cmd_agent_train(args: argparse.Namespace) -> None:
-    from nbv.agent.sac import agent_dir
+    from nbv.run import RunLayout
     from nbv.study import train_agent
 
     run, cfg = _run(args)
@@ -209,11 +213,12 @@ def cmd_agent_train(args: argparse.Namespace) -> None:
     print(
         f"agent {s['agent']}: {s['steps']} steps ({s['steps_per_second_this_call']} steps/s this call), "
         f"validation mean C_diff final {s['final_validation_mean_cdiff']:+.3f}, best "
-        f"{s['best_validation_mean_cdiff']:+.3f} -> {agent_dir(run, s['agent'])}"
+        f"{s['best_validation_mean_cdiff']:+.3f} -> {RunLayout(run).agent(s['agent']).dir}"
     )
 
 
 def cmd_evaluate(args: argparse.Namespace) -> None:
+    from nbv.run import RunLayout
     from nbv.study import evaluate_agent
 
     run, cfg = _run(args)
@@ -229,7 +234,7 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
             f"{100 * h['accuracy_fused']:>8.1f}% {100 * h['accuracy_most_confident']:>8.1f}% "
             f"{100 * h['accuracy_best_pose_oracle']:>15.1f}%"
         )
-    print(f"per-step tables, metrics and figures in {run / 'eval' / s['agent']}")
+    print(f"per-step tables, metrics and figures in {RunLayout(run).evaluation(s['agent']).dir}")
 
 
 def cmd_report(args: argparse.Namespace) -> None:
@@ -241,12 +246,13 @@ def cmd_report(args: argparse.Namespace) -> None:
 
 
 def cmd_reproduce(args: argparse.Namespace) -> None:
+    from nbv.run import RunLayout
     from nbv.study import default_jobs, reproduce
 
-    args.run = args.run or f"runs/{Path(args.preset).stem}"
-    stored = (Path(args.run) / "config.yaml").exists()
-    args.config = None
-    run, cfg = _run(args, None if stored else args.preset)
+    args.run = args.run or f"runs/{Path(args.config or 'quick').stem}"
+    stored = RunLayout(Path(args.run)).config.exists()
+    # a run folder keeps its config; a --config given for it must agree (open_run checks)
+    run, cfg = _run(args, args.config or (None if stored else "quick"))
     jobs = args.jobs or default_jobs(cfg)
     md, page = reproduce(cfg, run, jobs)
     print(f"study finished: {md} and {page}")
@@ -262,6 +268,7 @@ def cmd_bench(args: argparse.Namespace) -> None:
         run=Path(args.run) if args.run else None,
         log=lambda m: print(m, file=sys.stderr),
         endurance_steps=args.endurance,
+        overrides=args.overrides,
     )
     if args.json:
         atomic_write_json(args.json, result)
@@ -294,14 +301,12 @@ def build_parser() -> argparse.ArgumentParser:
     g = group("objects", "the TEOS L1 object sets")
     p = command(g, "export", cmd_objects_export, "write one binary STL (metres) per class")
     p.add_argument(
-        "--set",
-        dest="set",
+        "--objects",
         default="objects",
-        help="objects | distractors | complete | a mesh folder",
+        help="the object set: objects | distractors | complete | a mesh folder (default: objects)",
     )
     p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--config", default=None, help="preset name or YAML file")
-    p.set_defaults(overrides=[])
+    _config_args(p)
 
     g = group("scene", "render the scene")
     p = command(
@@ -393,7 +398,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser(
         "bench", help="benchmark every part of a step; targets as measured ratios (JSON)"
     )
-    p.set_defaults(handler=cmd_bench, overrides=[])
+    p.set_defaults(handler=cmd_bench)
     p.add_argument("--json", default=None, help="write the full results to this file")
     p.add_argument(
         "--quick", action="store_true", help="few repeats: checks the harness, not a measurement"
@@ -405,7 +410,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="STEPS",
         help="also run STEPS env steps in one process: memory growth, leaked PyBullet clients",
     )
-    p.add_argument("--config", default=None, help="preset or YAML (default: quick)")
+    _config_args(p)
     p.add_argument(
         "--run",
         default=None,
@@ -418,10 +423,22 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.set_defaults(handler=cmd_reproduce)
     p.add_argument(
-        "--preset", default="quick", help="tiny | quick | paper | a YAML file (default: quick)"
+        "--config",
+        "--preset",
+        dest="config",
+        default=None,
+        help="tiny | quick | standard | paper | a YAML file (default: quick, or the run's own "
+        "config when --run has one); --preset is the same flag",
     )
-    p.add_argument("--run", default=None, help="run folder (default: runs/<preset>)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--run", default=None, help="run folder (default: runs/<config>)")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override one config value (repeatable)",
+    )
     p.add_argument(
         "--jobs",
         type=_positive_int,

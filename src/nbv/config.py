@@ -105,8 +105,8 @@ class CameraConfig:
     )
     window_m: float = _f(
         0.25,
-        "hand view: side of the square window at the held object's depth (m); 0.25 fits every TEOS "
-        "shape in every orientation in the default action box (0.2 cuts 28 % of them)",
+        "hand view: side of the square window at the held object's depth (m); the default fits "
+        "every TEOS shape in every orientation in the default action box (docs/SCENE.md)",
         lo=0.01,
         hi=5.0,
     )
@@ -210,15 +210,15 @@ class ClassifierConfig:
     inference: Literal["reference", "fp32", "bf16", "auto"] = _f(
         "fp32",
         "inference path of the env and evaluation: fp32 = BN folded + channels_last as a frozen "
-        "TorchScript graph (arg-max identical to float32 on the test sets); bf16 is ~1.5x faster "
-        "here but agreed with float32 on only 98.5-98.8 % of the quick test images, below the "
-        "99.9 % required (docs/PERFORMANCE.md)",
+        "TorchScript graph (arg-max identical to float32 on the test sets); bf16 is faster where "
+        "the CPU has it but agreed with float32 too rarely (docs/PERFORMANCE.md)",
     )
     device: str = _f("auto", "auto | cpu | cuda | cuda:N")
     threads: int = _f(
         1,
         "torch CPU threads (0 = all cores). 1 by default: with 2 threads on a 2-core machine a "
-        "train step became 16x slower whenever the other core was busy (docs/PERFORMANCE.md)",
+        "train step became many times slower whenever the other core was busy "
+        "(docs/PERFORMANCE.md)",
         lo=0,
     )
 
@@ -261,13 +261,14 @@ class EnvConfig:
     )
     visible_fraction: bool = _f(
         False,
-        "report info['visible_fraction'] each step (a second render and two segmentation masks, "
-        "~0.8 ms at 64 px); off: the key is not in info",
+        "report info['visible_fraction'] each step (a second render and two segmentation masks; "
+        "cost in docs/PERFORMANCE.md); off: the key is not in info",
     )
     step_ik_restarts: int = _f(
         0,
         "random IK restarts for a step's pose before it is refused as unreachable; each costs "
-        "2-5 ms on a pose the arm cannot reach and they rescue ~0.5 % of reachable poses",
+        "an IK solve on a pose the arm cannot reach and they rescue few reachable poses "
+        "(docs/ENV.md)",
         lo=0,
     )
 

@@ -8,6 +8,7 @@ that names the first differing key.
 from __future__ import annotations
 
 from collections.abc import Iterable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -43,7 +44,7 @@ def open_run(
 ) -> tuple[Path, ExperimentConfig]:
     """Create or reopen a run folder; return it and its config (validated before any work)."""
     run = Path(run_dir)
-    stored = run / "config.yaml"
+    stored = RunLayout(run).config
     overrides = list(overrides)
     if stored.exists():
         try:
@@ -89,6 +90,173 @@ def open_run(
     except OSError as exc:
         raise ConfigError(f"--run {str(run)!r}: cannot write there ({exc.strerror})") from None
     return run, cfg
+
+
+@dataclass(frozen=True)
+class ClassifierFiles:
+    """``classifiers/<model>/``: checkpoints, TensorBoard, and its test-set figures."""
+
+    dir: Path
+
+    @property
+    def best(self) -> Path:
+        return self.dir / "best.pt"
+
+    @property
+    def last(self) -> Path:
+        return self.dir / "last.pt"
+
+    def test_file(self, test_set: str, kind: str, suffix: str = "png") -> Path:
+        """``test_<set>_<kind>.<suffix>``: kind ``confusion`` (png, csv) or ``umap`` (png)."""
+        return self.dir / f"test_{test_set}_{kind}.{suffix}"
+
+
+@dataclass(frozen=True)
+class AgentFiles:
+    """``agents/<agent>/``: the kept model, validation, checkpoints, training summary."""
+
+    dir: Path
+
+    @property
+    def best(self) -> Path:
+        return self.dir / "best_model.zip"
+
+    @property
+    def validation(self) -> Path:
+        return self.dir / "validation.csv"
+
+    @property
+    def training(self) -> Path:
+        return self.dir / "training.json"
+
+    @property
+    def checkpoints(self) -> Path:
+        return self.dir / "checkpoints"
+
+    @property
+    def config(self) -> Path:
+        """The agent's own resolved config (its preset on top of the run's)."""
+        return self.dir / "config.yaml"
+
+    @property
+    def tensorboard(self) -> Path:
+        return self.dir / "tensorboard"
+
+    def checkpoint(self, step: int) -> Path:
+        return self.checkpoints / f"step_{step:09d}"
+
+
+@dataclass(frozen=True)
+class EvalFiles:
+    """``eval/<agent>/``: one folder per policy (steps.csv, metrics.json), figures, summary."""
+
+    dir: Path
+
+    def steps(self, policy: str) -> Path:
+        return self.dir / policy / "steps.csv"
+
+    def metrics(self, policy: str) -> Path:
+        return self.dir / policy / "metrics.json"
+
+    @property
+    def summary(self) -> Path:
+        return self.dir / "summary.json"
+
+    def figure(self, name: str) -> Path:
+        return self.dir / name
+
+
+@dataclass(frozen=True)
+class RunLayout:
+    """Where everything of a run lives: the one place a path inside a run folder is spelled.
+
+    ``RunLayout(run).classifier("objects").best`` is ``run/classifiers/objects/best.pt``.
+    """
+
+    root: Path
+
+    @property
+    def config(self) -> Path:
+        return self.root / "config.yaml"
+
+    @property
+    def images(self) -> Path:
+        """The image sets (their own layout: ``nbv.data.generate.Layout``)."""
+        return self.root / "images"
+
+    @property
+    def manifest(self) -> Path:
+        return self.images / "manifest.json"
+
+    @property
+    def classifiers(self) -> Path:
+        return self.root / "classifiers"
+
+    def classifier(self, model: str) -> ClassifierFiles:
+        return ClassifierFiles(self.classifiers / model)
+
+    @property
+    def accuracy_json(self) -> Path:
+        return self.classifiers / "accuracy.json"
+
+    @property
+    def accuracy_md(self) -> Path:
+        return self.classifiers / "accuracy.md"
+
+    @property
+    def agents(self) -> Path:
+        return self.root / "agents"
+
+    def agent(self, name: str) -> AgentFiles:
+        return AgentFiles(self.agents / name)
+
+    def all_agents(self) -> list[AgentFiles]:
+        """Every agent folder of the run, in name order."""
+        return [AgentFiles(d) for d in sorted(self.agents.glob("*")) if d.is_dir()]
+
+    def validation_starts(self, mode: str) -> Path:
+        """The validation start poses, shared by every agent of a scene mode."""
+        return self.agents / f"val_starts_{mode}.npz"
+
+    @property
+    def validation_figure(self) -> Path:
+        return self.agents / "validation.png"
+
+    @property
+    def evals(self) -> Path:
+        return self.root / "eval"
+
+    def evaluation(self, agent: str) -> EvalFiles:
+        return EvalFiles(self.evals / agent)
+
+    def all_evaluations(self) -> list[EvalFiles]:
+        """Every evaluated agent's folder, in name order."""
+        return [EvalFiles(d) for d in sorted(self.evals.glob("*")) if d.is_dir()]
+
+    def eval_starts(self, mode: str) -> Path:
+        """The evaluation start poses, shared by every agent of a scene mode and the baselines."""
+        return self.evals / f"starts_{mode}.npz"
+
+    @property
+    def timings(self) -> Path:
+        return self.root / "timings.json"
+
+    @property
+    def wall_time(self) -> Path:
+        return self.root / "wall_time.json"
+
+    @property
+    def timings_lock(self) -> Path:
+        """Held while a stage adds its time to ``timings.json`` or ``wall_time.json``."""
+        return self.root / ".timings.lock"
+
+    @property
+    def report_md(self) -> Path:
+        return self.root / "report.md"
+
+    @property
+    def report_html(self) -> Path:
+        return self.root / "report.html"
 
 
 LOCK_FILE = ".nbv.lock"
@@ -152,7 +320,7 @@ def discard_if_untouched(run: Path, folder_existed: bool) -> bool:
     Returns whether it was undone."""
     if not _untouched(run):
         return False
-    (run / "config.yaml").unlink()
+    RunLayout(run).config.unlink()
     (run / LOCK_FILE).unlink(missing_ok=True)
     for d in sorted((p for p in run.rglob("*") if p.is_dir()), reverse=True):
         d.rmdir()

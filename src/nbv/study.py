@@ -18,6 +18,7 @@ from nbv.config import ExperimentConfig, agent_folder_name, view_words, with_ove
 from nbv.errors import ConfigError, DataError
 from nbv.io import atomic_write_csv, atomic_write_json, atomic_write_text
 from nbv.paper import MODEL_LABELS
+from nbv.run import RunLayout
 
 MODEL_TRAIN_SET = {"objects": "objects", "robot": "robot", "robot_pre": "robot"}
 
@@ -26,13 +27,13 @@ def log(msg: str) -> None:
     print(msg, flush=True)
 
 
-def record_time(run: Path, stage: str, seconds: float, file: str = "timings.json") -> None:
-    """Add this call's wall time to ``timings.json`` (summed over resumed calls). Stages that run
-    at once (``nbv reproduce --jobs``) update it under a lock."""
+def record_time(run: Path, stage: str, seconds: float, path: Path | None = None) -> None:
+    """Add this call's wall time to ``timings.json`` (or ``path``), summed over resumed calls.
+    Stages that run at once (``nbv reproduce --jobs``) update it under a lock."""
     from nbv.io import exclusive, read_json
 
-    path = run / file
-    with exclusive(run / ".timings.lock"):
+    path = path or RunLayout(run).timings
+    with exclusive(RunLayout(run).timings_lock):
         data: dict[str, Any] = read_json(path, "stage timings") if path.exists() else {}
         data[stage] = round(float(data.get(stage, 0.0)) + seconds, 2)
         atomic_write_json(path, data)
@@ -61,8 +62,6 @@ def generate_dataset(cfg: ExperimentConfig, run: Path) -> dict[str, Any]:
 
 
 # ----------------------------------------------------------------------------- classifiers
-def classifier_dir(run: Path, model: str) -> Path:
-    return run / "classifiers" / model
 
 
 def train_model(cfg: ExperimentConfig, run: Path, model: str) -> Any:
@@ -77,7 +76,7 @@ def train_model(cfg: ExperimentConfig, run: Path, model: str) -> Any:
     data = load_image_set(run, MODEL_TRAIN_SET[model], cfg)
     init = None
     if model == "robot_pre":
-        init = classifier_dir(run, "objects") / "best.pt"
+        init = RunLayout(run).classifier("objects").best
         if not init.exists():
             raise DataError(
                 f"M_pre(S_robot) is fine-tuned from M(S_objects), which is not trained in {str(run)!r}: "
@@ -92,7 +91,7 @@ def train_model(cfg: ExperimentConfig, run: Path, model: str) -> Any:
         data.labels[va],
         n_classes=len(data.class_names),
         cfg=cfg.classifier,
-        out_dir=classifier_dir(run, model),
+        out_dir=RunLayout(run).classifier(model).dir,
         seed=cfg.seed + list(MODEL_TRAIN_SET).index(model),
         init_checkpoint=init,
         log=lambda m: log(f"[{MODEL_LABELS[model]}] {m}"),
@@ -112,7 +111,7 @@ def evaluate_classifiers(cfg: ExperimentConfig, run: Path) -> dict[str, Any]:
 
     t0 = time.perf_counter()
     sets = {s: load_image_set(run, s, cfg) for s in ("objects", "robot") if s in cfg.dataset.sets}
-    out_dir = run / "classifiers"
+    layout = RunLayout(run)
     results: dict[str, Any] = {
         "preset": cfg.name,
         "image_size_px": cfg.scene.camera.size_px,
@@ -122,7 +121,7 @@ def evaluate_classifiers(cfg: ExperimentConfig, run: Path) -> dict[str, Any]:
         "models": {},
     }
     for model in MODEL_TRAIN_SET:
-        ckpt = classifier_dir(run, model) / "best.pt"
+        ckpt = layout.classifier(model).best
         if not ckpt.exists():
             continue
         predictor = Predictor.from_checkpoint(ckpt, device=cfg.classifier.device, fast="fp32")
@@ -133,9 +132,9 @@ def evaluate_classifiers(cfg: ExperimentConfig, run: Path) -> dict[str, Any]:
             y, pred = data.labels[te], probs.argmax(1)
             n = len(data.class_names)
             cm = confusion_matrix(y, pred, n)
-            stem = out_dir / model / f"test_{set_name}"
+            files = layout.classifier(model)
             np.savetxt(
-                stem.with_name(stem.name + "_confusion.csv"),
+                files.test_file(set_name, "confusion", "csv"),
                 cm,
                 delimiter=",",
                 fmt="%.4f",
@@ -144,14 +143,14 @@ def evaluate_classifiers(cfg: ExperimentConfig, run: Path) -> dict[str, Any]:
             plots.confusion(
                 cm,
                 data.class_names,
-                stem.with_name(stem.name + "_confusion.png"),
+                files.test_file(set_name, "confusion"),
                 f"{MODEL_LABELS[model]} on the {set_name} test set ({cfg.name})",
             )
             plots.umap_embedding(
                 probs,
                 y,
                 data.class_names,
-                stem.with_name(stem.name + "_umap.png"),
+                files.test_file(set_name, "umap"),
                 f"UMAP of {MODEL_LABELS[model]} outputs, {set_name} test set",
                 seed=cfg.seed,
             )
@@ -170,8 +169,8 @@ def evaluate_classifiers(cfg: ExperimentConfig, run: Path) -> dict[str, Any]:
         results["models"][model] = entry
     if not results["models"]:
         raise DataError(f"no trained classifier in {str(run)!r}: run `nbv classifier train` first")
-    atomic_write_json(out_dir / "accuracy.json", results)
-    atomic_write_text(out_dir / "accuracy.md", accuracy_markdown(results))
+    atomic_write_json(layout.accuracy_json, results)
+    atomic_write_text(layout.accuracy_md, accuracy_markdown(results))
     record_time(run, "classifier_evaluate", time.perf_counter() - t0)
     return results
 
@@ -248,7 +247,7 @@ def evaluate_agent(cfg: ExperimentConfig, run: Path, agent: str) -> dict[str, An
     """
     from tqdm import tqdm
 
-    from nbv.agent.sac import agent_dir, validation_starts
+    from nbv.agent.sac import validation_starts
     from nbv.env import NextBestViewEnv
     from nbv.evaluate import plots
     from nbv.evaluate.metrics import evaluate_episodes, to_episodes
@@ -260,32 +259,30 @@ def evaluate_agent(cfg: ExperimentConfig, run: Path, agent: str) -> dict[str, An
     # the paper's evaluation: fixed-length episodes, no stopping rule
     acfg = with_overrides(acfg, "env.confidence_threshold=0.0")
     e = acfg.eval  # its policy names are checked with the config (config.EVAL_POLICIES)
-    best = agent_dir(run, name) / "best_model.zip"
+    layout = RunLayout(run)
+    best = layout.agent(name).best
     if "agent" in e.policies and not best.exists():
         raise DataError(
             f"agent {name!r} is not trained in {str(run)!r}: run `nbv agent train --agent {agent} --run {run}` first"
         )
     t0 = time.perf_counter()
     env = NextBestViewEnv(acfg, run=run, threads=1)
-    out = run / "eval" / name
-    classifier_hash = file_sha256(run / "classifiers" / acfg.env.classifier / "best.pt")
+    files = layout.evaluation(name)
+    classifier_hash = file_sha256(layout.classifier(acfg.env.classifier).best)
     try:
         eval_cfg = with_overrides(
             acfg,
             f"agent.val_episodes_per_object={e.episodes_per_object}",
             f"seed={acfg.seed + 7919}",
         )
-        starts = validation_starts(
-            eval_cfg, env.n_classes, run / "eval" / f"starts_{acfg.scene.mode}.npz"
-        )
+        starts = validation_starts(eval_cfg, env.n_classes, layout.eval_starts(acfg.scene.mode))
         results: dict[str, Any] = {}
         for policy_name in e.policies:
-            pdir = out / policy_name
             inputs = {"classifier_sha256": classifier_hash}
             if policy_name == "agent":
                 inputs["agent_sha256"] = file_sha256(best)
-            if (pdir / "metrics.json").exists():
-                done = read_json(pdir / "metrics.json", "evaluation metrics")
+            if files.metrics(policy_name).exists():
+                done = read_json(files.metrics(policy_name), "evaluation metrics")
                 if done.get("inputs") == inputs:
                     results[policy_name] = done
                     continue
@@ -298,7 +295,7 @@ def evaluate_agent(cfg: ExperimentConfig, run: Path, agent: str) -> dict[str, An
                 except Exception as exc:
                     raise DataError(
                         f"agent checkpoint {str(best)!r} cannot be loaded ({type(exc).__name__}); "
-                        f"retrain it: delete {str(agent_dir(run, name))!r} and run `nbv agent "
+                        f"retrain it: delete {str(layout.agent(name).dir)!r} and run `nbv agent "
                         f"train --agent {agent} --run {run}`"
                     ) from None
             else:
@@ -313,21 +310,21 @@ def evaluate_agent(cfg: ExperimentConfig, run: Path, agent: str) -> dict[str, An
             )
             rows = rollout(policy, env, starts, e.steps, policy_name, progress=bar.update)
             bar.close()
-            atomic_write_csv(pdir / "steps.csv", rows)
+            atomic_write_csv(files.steps(policy_name), rows)
             table = {k: np.array([r[k] for r in rows]) for k in rows[0]}
             metrics = evaluate_episodes(to_episodes(table), env.n_classes)
             metrics["description"] = DESCRIPTIONS.get(policy_name, policy_name)
             knows = knowledge(policy_name, acfg.env.observation)
             metrics["knows"], metrics["deployable"] = knows._asdict(), knows.deployable
             metrics["inputs"] = inputs
-            atomic_write_json(pdir / "metrics.json", metrics)
+            atomic_write_json(files.metrics(policy_name), metrics)
             results[policy_name] = metrics
     finally:
         env.close()
     names = env.scene.object_set.names
     plots.accuracy_vs_actions(
         {p: m["accuracy_vs_actions"] for p, m in results.items()},
-        out / "accuracy_vs_actions.png",
+        files.figure("accuracy_vs_actions.png"),
         f"{name}: accuracy after k actions ({cfg.name})",
         cis={p: m["accuracy_vs_actions_ci95"] for p, m in results.items()},
     )
@@ -336,13 +333,13 @@ def evaluate_agent(cfg: ExperimentConfig, run: Path, agent: str) -> dict[str, An
         plots.confusion(
             cm,
             names,
-            out / "agent_best_pose_confusion.png",
+            files.figure("agent_best_pose_confusion.png"),
             f"{name}: best pose (label-chosen, oracle)",
         )
         _best_pose_umap(
-            out / "agent" / "steps.csv",
+            files.steps("agent"),
             names,
-            out / "agent_best_pose_umap.png",
+            files.figure("agent_best_pose_umap.png"),
             f"{name}: best-pose outputs",
             cfg.seed,
         )
@@ -368,7 +365,7 @@ def evaluate_agent(cfg: ExperimentConfig, run: Path, agent: str) -> dict[str, An
         "policies": {p: _headline(m) for p, m in results.items()},
         "agent_minus_policy_fused": paired,
     }
-    atomic_write_json(out / "summary.json", summary)
+    atomic_write_json(files.summary, summary)
     record_time(run, f"eval_{name}", time.perf_counter() - t0)
     return summary
 
@@ -435,13 +432,14 @@ def write_report(run: Path, seeds: list[Path] | None = None) -> tuple[Path, Path
     from nbv.evaluate.report import write_report as _write
     from nbv.run import first_difference
 
-    mine = yaml.safe_load((run / "config.yaml").read_text())
+    mine = yaml.safe_load(RunLayout(run).config.read_text())
     for other in seeds or []:
-        if not (other / "eval").is_dir() or not (other / "config.yaml").exists():
+        theirs_layout = RunLayout(other)
+        if not theirs_layout.evals.is_dir() or not theirs_layout.config.exists():
             raise DataError(
                 f"--seeds: {str(other)!r} has no evaluation (run `nbv evaluate` there first)"
             )
-        theirs = yaml.safe_load((other / "config.yaml").read_text())
+        theirs = yaml.safe_load(theirs_layout.config.read_text())
         diff = first_difference({**mine, "seed": 0}, {**theirs, "seed": 0})
         if diff:
             raise ConfigError(
@@ -578,7 +576,7 @@ def reproduce(cfg: ExperimentConfig, run: Path, jobs: int = 1) -> tuple[Path, Pa
     generate_dataset(cfg, run)
     run_tasks(cfg, run, study_tasks(cfg), jobs)
     seconds = time.perf_counter() - t0
-    record_time(run, f"reproduce_jobs{jobs}", seconds, file="wall_time.json")
+    record_time(run, f"reproduce_jobs{jobs}", seconds, RunLayout(run).wall_time)
     paths = write_report(run)
     log(f"[reproduce] done in {seconds:.0f} s (this call, jobs {jobs})")
     return paths

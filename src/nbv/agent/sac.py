@@ -32,11 +32,8 @@ from nbv.io import (
     file_sha256,
     read_json,
 )
+from nbv.run import AgentFiles, RunLayout
 from nbv.seeding import make_rng
-
-
-def agent_dir(run: Path, name: str) -> Path:
-    return run / "agents" / name
 
 
 def learning_starts(cfg: ExperimentConfig, n_classes: int) -> int:
@@ -171,8 +168,10 @@ def train_agent(
     from nbv.env import NextBestViewEnv
     from nbv.evaluate.plots import validation_curves
 
-    out = agent_dir(run, name)
-    clf = run / "classifiers" / cfg.env.classifier / "best.pt"
+    layout = RunLayout(run)
+    files = layout.agent(name)
+    out = files.dir
+    clf = layout.classifier(cfg.env.classifier).best
     if not clf.exists():
         raise DataError(
             f"agent {name!r} needs classifier {cfg.env.classifier!r}, which is not trained in {str(run)!r}: "
@@ -180,7 +179,7 @@ def train_agent(
         )
     init = None
     if cfg.agent.init_from:
-        init = agent_dir(run, cfg.agent.init_from) / "best_model.zip"
+        init = layout.agent(cfg.agent.init_from).best
         if not init.exists():
             raise DataError(
                 f"agent {name!r} starts from agent {cfg.agent.init_from!r}, which is not trained in {str(run)!r}"
@@ -191,14 +190,14 @@ def train_agent(
         return finished
     state = read_checkpoint(out)  # checked before any env or file is made
     out.mkdir(parents=True, exist_ok=True)  # after the checks: a refused call writes nothing
-    save_config(cfg, out / "config.yaml")
+    save_config(cfg, files.config)
     a = cfg.agent
     torch.set_num_threads(1)
     vec = make_vec_env(cfg, run, cfg.seed)
     val_env = NextBestViewEnv(cfg, run=run, threads=1)
     n_classes = val_env.n_classes
     # one list per scene mode: every agent of the mode is validated from the same starts
-    starts = validation_starts(cfg, n_classes, run / "agents" / f"val_starts_{cfg.scene.mode}.npz")
+    starts = validation_starts(cfg, n_classes, layout.validation_starts(cfg.scene.mode))
     rows: list[dict[str, Any]] = state["validation"] if state else []
     kwargs: dict[str, Any] = dict(
         learning_rate=a.lr,
@@ -213,7 +212,7 @@ def train_agent(
         target_update_interval=a.target_update_interval,
         target_entropy=a.target_entropy if a.target_entropy == "auto" else float(a.target_entropy),
         policy_kwargs={"net_arch": list(a.net_arch), "activation_fn": torch.nn.ReLU},
-        tensorboard_log=str(out / "tensorboard"),
+        tensorboard_log=str(files.tensorboard),
         device=a.device,
         seed=cfg.seed,
         verbose=0,
@@ -225,7 +224,7 @@ def train_agent(
                 folder / "model.zip",
                 env=vec,
                 device=a.device,
-                tensorboard_log=str(out / "tensorboard"),
+                tensorboard_log=str(files.tensorboard),
                 force_reset=False,  # keep the saved observation: the restored envs must match it
             )
         except Exception as exc:
@@ -265,10 +264,10 @@ def train_agent(
         )
         if getattr(model, "_logger", None) is not None:  # no logger before learn() (resumed, done)
             model.logger.record("validation/mean_cdiff", mean)
-        atomic_write_csv(out / "validation.csv", rows)
+        atomic_write_csv(files.validation, rows)
         if mean > best:
             best = mean
-            atomic_save_with(out / "best_model.zip", lambda p: model.save(p))
+            atomic_save_with(files.best, lambda p: model.save(p))
         log(
             f"[{name}] step {model.num_timesteps}: validation mean C_diff {mean:+.3f} (best {best:+.3f})"
         )
@@ -344,7 +343,7 @@ def train_agent(
         "n_envs": a.n_envs,
         "vec_env": vec_env_kind(cfg) if a.n_envs > 1 else "single",
     }
-    atomic_write_json(out / "training.json", summary)
+    atomic_write_json(files.training, summary)
     validation_curves(run)
     return summary
 
@@ -356,8 +355,9 @@ def _next_multiple(step: int, every: int) -> int:
 
 def _finished(out: Path, cfg: ExperimentConfig) -> dict[str, Any] | None:
     """The training summary of an agent that has reached ``agent.total_steps`` (else None)."""
-    path = out / "training.json"
-    if not path.exists() or not (out / "best_model.zip").exists():
+    files = AgentFiles(out)
+    path = files.training
+    if not path.exists() or not files.best.exists():
         return None
     summary = read_json(path, "agent training summary")
     if not isinstance(summary, dict) or not isinstance(summary.get("steps"), int):
@@ -378,7 +378,7 @@ def write_checkpoint(
     import shutil
 
     step = int(model.num_timesteps)
-    folder = out / "checkpoints" / f"step_{step:09d}"
+    folder = AgentFiles(out).checkpoint(step)
     committed = read_checkpoint(out) if (out / CHECKPOINT).exists() else None
     if committed is not None and committed["num_timesteps"] == step:
         # the same step again (the last one, after a final validation): the model and buffer
@@ -398,7 +398,7 @@ def write_checkpoint(
         "seconds": seconds,
     }
     atomic_write_json(out / CHECKPOINT, state)
-    for old in (out / "checkpoints").iterdir():
+    for old in AgentFiles(out).checkpoints.iterdir():
         if old != folder:
             shutil.rmtree(old, ignore_errors=True)
 

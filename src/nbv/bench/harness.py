@@ -12,13 +12,14 @@ import platform
 import resource
 import statistics
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from nbv.config import ExperimentConfig, load_config, with_overrides
+from nbv.run import RunLayout
 
 
 def _median_ms(fn: Callable[..., Any], repeats: int, warmup: int = 2) -> float:
@@ -39,7 +40,7 @@ class _Model:
     def make(cfg: ExperimentConfig, n_classes: int, fast: str, run: Path | None) -> Any:
         from nbv.classifier import BasicNet, Predictor
 
-        ckpt = run / "classifiers" / "objects" / "best.pt" if run else None
+        ckpt = RunLayout(run).classifier("objects").best if run else None
         if ckpt is not None and ckpt.exists():
             return Predictor.from_checkpoint(
                 ckpt, device=cfg.classifier.device, fast=fast, threads=1
@@ -256,7 +257,7 @@ def bench_agreement(cfg: ExperimentConfig, run: Path) -> dict[str, Any]:
         data = load_image_set(run, name, cfg)
         parts.append(np.asarray(data.images.take(data.indices("test"))[:]))
     images = np.concatenate(parts)
-    ckpt = run / "classifiers" / "objects" / "best.pt"
+    ckpt = RunLayout(run).classifier("objects").best
     ref = Predictor.from_checkpoint(ckpt, device="cpu", fast="reference", threads=1)
     out: dict[str, Any] = {"agreement_test_images": len(images)}
     for fast in ("fp32", "bf16"):
@@ -472,17 +473,20 @@ def run_bench(
     tmp: Path | None = None,
     log: Callable[[str], Any] = print,
     endurance_steps: int = 0,
+    overrides: Sequence[str] = (),
 ) -> dict[str, Any]:
-    """Everything; ``quick`` = few repeats (a smoke test that the harness works, not a measurement)."""
+    """Everything; ``quick`` = few repeats (a smoke test that the harness works, not a measurement).
+    ``overrides``: KEY=VALUE on top of ``config``, as ``--set``."""
     import tempfile
 
-    cfg = load_config(config)
+    cfg = load_config(config, list(overrides))
     if quick:
         cfg = with_overrides(cfg, "scene.objects.count=3", "dataset.chunk_size=16")
     reps = 5 if quick else 50
     env_steps = 10 if quick else 600
     result: dict[str, Any] = {
         "config": config,
+        "overrides": list(overrides),
         "quick": quick,
         "size_px": cfg.scene.camera.size_px,
         "view": cfg.scene.camera.view,
@@ -517,9 +521,9 @@ def run_bench(
     with tempfile.TemporaryDirectory(dir=tmp) as d:
         result["generation_images_per_s_1worker"] = bench_generation(cfg, Path(d), 1)
         result["generation_images_per_s_2workers"] = bench_generation(cfg, Path(d), 2)
-    if run is not None and (run / "classifiers" / "objects" / "best.pt").exists():
+    if run is not None and RunLayout(run).classifier("objects").best.exists():
         log("bench: fast-path agreement on the run's test set")
-        result.update(bench_agreement(load_config(str(run / "config.yaml")), run))
+        result.update(bench_agreement(load_config(str(RunLayout(run).config)), run))
     if endurance_steps:
         log(f"bench: endurance ({endurance_steps} env steps)")
         result.update(bench_endurance(cfg, endurance_steps, run))

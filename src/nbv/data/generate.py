@@ -35,6 +35,7 @@ from nbv.io import (
     load_npy,
     read_json,
 )
+from nbv.run import RunLayout
 from nbv.seeding import make_rng
 
 SPLITS = ("train", "val", "test")
@@ -222,7 +223,7 @@ def generate_image_sets(
 
     o = cfg.scene.objects
     names = make_object_set(o.set, count=o.count, frame=o.frame, mesh_scale=o.mesh_scale).names
-    layout = Layout(run / "images")
+    layout = Layout(RunLayout(run).images)
     total = n_chunks(cfg, len(names))
     for stale in layout.root.glob("*/.*.tmp"):  # left by a killed run: never a finished chunk
         stale.unlink(missing_ok=True)
@@ -344,7 +345,7 @@ class ImageSet:
 
 
 def load_image_set(run: Path, set_name: str, cfg: ExperimentConfig) -> ImageSet:
-    layout = Layout(run / "images")
+    layout = Layout(RunLayout(run).images)
     if not layout.manifest.exists():
         raise DataError(
             f"no image sets in {str(run)!r}: run `nbv dataset generate --run {run}` first"

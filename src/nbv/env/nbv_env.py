@@ -489,7 +489,9 @@ def load_classifier(
             raise ConfigError(
                 "env: give a classifier (a checkpoint path or a model) or the run folder that has one"
             )
-        classifier = Path(run) / "classifiers" / cfg.env.classifier / "best.pt"
+        from nbv.run import RunLayout
+
+        classifier = RunLayout(Path(run)).classifier(cfg.env.classifier).best
         if not Path(classifier).exists():
             raise DataError(
                 f"env.classifier {cfg.env.classifier!r} is not trained in {str(run)!r} ({classifier} missing): "

@@ -89,7 +89,10 @@ def validation_curves(run: Path) -> Path | None:
     paper's figure); written to ``agents/validation.png``."""
     import csv
 
-    files = sorted((run / "agents").glob("*/validation.csv"))
+    from nbv.run import RunLayout
+
+    layout = RunLayout(run)
+    files = [a.validation for a in layout.all_agents() if a.validation.exists()]
     if not files:
         return None
     plt = _plt()
@@ -108,7 +111,7 @@ def validation_curves(run: Path) -> Path | None:
     ax.set_ylabel("validation mean C_diff")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    path = run / "agents" / "validation.png"
+    path = layout.validation_figure
     _save(fig, path)
     return path
 

@@ -15,6 +15,7 @@ import numpy as np
 from nbv import paper
 from nbv.io import atomic_write_text
 from nbv.paper import MODEL_LABELS
+from nbv.run import RunLayout
 
 
 def machine() -> dict[str, Any]:
@@ -58,7 +59,7 @@ def _pct(v: float | None) -> str:
 
 
 def _class_names(run: Path) -> list[str]:
-    manifest = _load(run / "images" / "manifest.json")
+    manifest = _load(RunLayout(run).manifest)
     return list(manifest["class_names"]) if manifest else []
 
 
@@ -69,8 +70,10 @@ def seed_table(runs: list[Path]) -> list[str]:
 
     by_key: dict[tuple[str, str], list[float]] = {}
     for r in runs:
-        for summary_path in sorted((r / "eval").glob("*/summary.json")):
-            s = _load(summary_path)
+        for files in RunLayout(r).all_evaluations():
+            if not files.summary.exists():
+                continue
+            s = _load(files.summary)
             for policy, h in s["policies"].items():
                 by_key.setdefault((s["agent"], policy), []).append(h["accuracy_fused"])
     lines = [
@@ -92,7 +95,8 @@ def seed_table(runs: list[Path]) -> list[str]:
 
 
 def build_markdown(run: Path, seeds: list[Path] | None = None) -> str:
-    cfg_text = (run / "config.yaml").read_text() if (run / "config.yaml").exists() else ""
+    layout = RunLayout(run)
+    cfg_text = layout.config.read_text() if layout.config.exists() else ""
     preset = re.search(r"^name: (.*)$", cfg_text, re.M)
     name = html.escape(preset.group(1) if preset else run.name)
     # text that comes from file or folder names is escaped: the HTML page must not run it
@@ -103,14 +107,14 @@ def build_markdown(run: Path, seeds: list[Path] | None = None) -> str:
         "number needs the true label, is stated with it.",
         "",
     ]
-    acc = run / "classifiers" / "accuracy.md"
+    acc = layout.accuracy_md
     out += ["## 1. Classifiers (paper Table I)", ""]
     if acc.exists():
         out += [acc.read_text().strip(), ""]
         for model in ("objects", "robot", "robot_pre"):
             for s in ("objects", "robot"):
                 for kind in ("confusion", "umap"):
-                    p = run / "classifiers" / model / f"test_{s}_{kind}.png"
+                    p = layout.classifier(model).test_file(s, kind)
                     if p.exists():
                         out.append(f"![{model} on {s}: {kind}]({p.relative_to(run)})")
         out.append("")
@@ -128,7 +132,7 @@ def build_markdown(run: Path, seeds: list[Path] | None = None) -> str:
         out.append("")
 
     out += ["## 2. Agents (paper Table II)", ""]
-    agents = sorted((run / "agents").glob("*/training.json"))
+    agents = [a.training for a in layout.all_agents() if a.training.exists()]
     if agents:
         out += [
             "| agent | classifier | mode | steps/episode | observation | steps trained | steps/s | validation mean C_diff (final / best) |",
@@ -141,12 +145,12 @@ def build_markdown(run: Path, seeds: list[Path] | None = None) -> str:
                 f"{t['steps']} | {t['steps_per_second_this_call']} | {t['final_validation_mean_cdiff']:+.3f} / {t['best_validation_mean_cdiff']:+.3f} |"
             )
         out += ["", f"The paper trained each agent for {paper.SAC.total_steps:,} steps.", ""]
-        if (run / "agents" / "validation.png").exists():
-            out += ["![validation curves](agents/validation.png)", ""]
+        if layout.validation_figure.exists():
+            out += [f"![validation curves]({layout.validation_figure.relative_to(run)})", ""]
     else:
         out += ["(no agent trained yet)", ""]
 
-    summaries = [_load(p) for p in sorted((run / "eval").glob("*/summary.json"))]
+    summaries = [_load(e.summary) for e in layout.all_evaluations() if e.summary.exists()]
     out += ["## 3. Evaluation", ""]
     if summaries:
         out += headline(summaries)
@@ -156,13 +160,13 @@ def build_markdown(run: Path, seeds: list[Path] | None = None) -> str:
         out += ["### Across seeds", "", *seed_table([run, *seeds])]
 
     out += ["## 4. Wall time per stage", ""]
-    timings = _load(run / "timings.json") or {}
+    timings = _load(layout.timings) or {}
     if timings:
         out += ["| stage | seconds |", "|---|---|"] + [
             f"| {k} | {v:.1f} |" for k, v in timings.items()
         ]
         out += [f"| **sum of stages** | **{sum(timings.values()):.1f}** |", ""]
-    walls = _load(run / "wall_time.json") or {}
+    walls = _load(layout.wall_time) or {}
     if walls:  # per `--jobs` value: stages run at once with jobs > 1, so the sum exceeds the wall
         out += [
             "`nbv reproduce` wall time (s, summed over its calls): "
@@ -242,7 +246,8 @@ def agent_section(run: Path, s: dict[str, Any]) -> list[str]:
     """The paper's table for one agent (the paper's own row beside agent 5 in robot mode only)
     and every policy's decisions, with what each policy knows and what it cost."""
     agent = s["agent"]
-    m = _load(run / "eval" / agent / "agent" / "metrics.json")
+    files = RunLayout(run).evaluation(agent)
+    m = _load(files.metrics("agent"))
     h_agent = s["policies"].get("agent")
     knows = _knows(h_agent) if h_agent else ""
     out = [
@@ -334,8 +339,8 @@ def agent_section(run: Path, s: dict[str, Any]) -> list[str]:
         "agent_best_pose_confusion.png",
         "agent_best_pose_umap.png",
     ):
-        if (run / "eval" / agent / fig).exists():
-            out.append(f"![{agent} {fig}](eval/{agent}/{fig})")
+        if files.figure(fig).exists():
+            out.append(f"![{agent} {fig}]({files.figure(fig).relative_to(run)})")
     out += [
         "",
         "Brackets: 95 % bootstrap intervals over the start poses (one training seed; several seeds would also give the spread over training runs).",
@@ -372,6 +377,7 @@ def markdown_to_html(md: str, run: Path) -> str:
 def write_report(run: Path, seeds: list[Path] | None = None) -> tuple[Path, Path]:
     """``seeds``: other run folders of the same study with other seeds (confidence intervals)."""
     md = build_markdown(run, seeds)
-    atomic_write_text(run / "report.md", md)
-    atomic_write_text(run / "report.html", markdown_to_html(md, run))
-    return run / "report.md", run / "report.html"
+    layout = RunLayout(run)
+    atomic_write_text(layout.report_md, md)
+    atomic_write_text(layout.report_html, markdown_to_html(md, run))
+    return layout.report_md, layout.report_html
