@@ -306,3 +306,23 @@ def test_an_episode_start_can_be_replayed(fake_classifier):
         assert np.array_equal(obs, again) and info["true_class"] == info2["true_class"]
     finally:
         env.close()
+
+
+def test_the_action_box_maps_actions_to_poses_and_back():
+    from nbv.env.action_box import ActionBox
+
+    box = ActionBox(np.array([0.4, 0.22, 0.5]), np.array([0.8, 0.32, 0.6]))
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-1, 1, size=(50, 7))
+    for a in actions:
+        pose = box.to_pose(a)
+        assert np.all(pose[:3] >= box.lo - 1e-12) and np.all(pose[:3] <= box.hi + 1e-12)
+        assert np.isclose(np.linalg.norm(pose[3:]), 1.0)
+        back = box.from_pose(pose)
+        assert np.allclose(back[:3], a[:3], atol=1e-6)
+        assert np.allclose(box.to_pose(back), pose, atol=1e-6)
+    # the corners, and positions outside the box: clipped to +-1 as actions, +-2 as observations
+    assert np.allclose(box.normalise(box.lo), -1.0) and np.allclose(box.normalise(box.hi), 1.0)
+    far = box.hi + 10 * (box.hi - box.lo)
+    assert np.allclose(box.from_pose(np.r_[far, 0, 0, 0, 1])[:3], 1.0)
+    assert np.allclose(box.normalise(far), 2.0)

@@ -148,14 +148,13 @@ def reachable_actions(cfg: ExperimentConfig, n: int, seed: int = 0) -> np.ndarra
     """``n`` absolute-mode actions whose poses the arm reaches from its home pose (so a warm-started
     step, which also tries the home pose, reaches them too): every step on them moves, renders and
     classifies, like most steps of a trained agent."""
-    from types import SimpleNamespace
-
-    from nbv.policies import pose_to_action
+    from nbv.env.action_box import ActionBox
     from nbv.sim.scene import Scene
 
     out: list[np.ndarray] = []
     rng = np.random.default_rng(seed)
     with Scene(with_overrides(cfg, "scene.mode=robot").scene) as scene:
+        box = ActionBox(scene.box_lo_m, scene.box_hi_m)
         scene.set_object(0)
         assert scene.arm is not None
         while len(out) < n:
@@ -163,7 +162,7 @@ def reachable_actions(cfg: ExperimentConfig, n: int, seed: int = 0) -> np.ndarra
                 if scene.arm.clearly_unreachable(pose):
                     continue
                 if scene.move_to(pose, warm_start=False, restarts=0).reachable:
-                    out.append(pose_to_action(SimpleNamespace(scene=scene), pose))
+                    out.append(box.from_pose(pose))
     return np.stack(out[:n])
 
 

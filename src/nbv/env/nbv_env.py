@@ -12,6 +12,7 @@ from gymnasium import spaces
 
 from nbv.classifier.metrics import confidence_difference, fuse_probabilities
 from nbv.config import ExperimentConfig, load_config
+from nbv.env.action_box import ActionBox
 from nbv.errors import ConfigError, DataError
 from nbv.geometry import normalize_quat, quat_angle_deg, quat_multiply, rotvec_to_quat
 from nbv.sim.scene import PoseResult, Scene, SceneState, View
@@ -137,7 +138,7 @@ class NextBestViewEnv(gym.Env):
         self.observation_space = spaces.Box(
             low.astype(np.float32), high.astype(np.float32), dtype=np.float32
         )
-        self._box_lo, self._box_hi = self.scene.box_lo_m, self.scene.box_hi_m
+        self.box = ActionBox(self.scene.box_lo_m, self.scene.box_hi_m)
         self._episode = -1
         self._episode_start: dict[str, Any] = {}
         self._object = 0
@@ -161,16 +162,15 @@ class NextBestViewEnv(gym.Env):
     # ------------------------------------------------------------------ action -> pose
     def action_to_pose(self, action: np.ndarray) -> np.ndarray:
         """The commanded world pose (7,) for a (clipped) action."""
-        lo, hi = self._box_lo, self._box_hi
         if self.cfg.env.action_mode == "absolute":
-            pos = lo + (action[:3] + 1.0) * 0.5 * (hi - lo)
-            quat = normalize_quat(action[3:7])
-        else:
-            assert self._view is not None
-            current = self._view.pose.achieved
-            pos = np.clip(current[:3] + action[:3] * self.cfg.env.delta_position_m, lo, hi)
-            rot = rotvec_to_quat(action[3:6] * np.radians(self.cfg.env.delta_rotation_deg))
-            quat = normalize_quat(quat_multiply(rot, current[3:7]))
+            return self.box.to_pose(action)
+        assert self._view is not None
+        current = self._view.pose.achieved
+        pos = np.clip(
+            current[:3] + action[:3] * self.cfg.env.delta_position_m, self.box.lo, self.box.hi
+        )
+        rot = rotvec_to_quat(action[3:6] * np.radians(self.cfg.env.delta_rotation_deg))
+        quat = normalize_quat(quat_multiply(rot, current[3:7]))
         return np.concatenate([pos, quat])
 
     def _check_action(self, action: Any) -> tuple[np.ndarray, int]:
@@ -278,9 +278,7 @@ class NextBestViewEnv(gym.Env):
     def _get_obs(self) -> np.ndarray:
         assert self._view is not None
         pose = self._view.pose.achieved
-        pos = np.clip(
-            2.0 * (pose[:3] - self._box_lo) / (self._box_hi - self._box_lo) - 1.0, -2.0, 2.0
-        )
+        pos = self.box.normalise(pose[:3])
         e = self.cfg.env
         if e.observation == "paper":
             extra = [self.cdiff]

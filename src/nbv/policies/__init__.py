@@ -7,7 +7,6 @@ from nbv.policies.baselines import (
     Baseline,
     Knowledge,
     knowledge,
-    pose_to_action,
 )
 
 __all__ = [
@@ -17,5 +16,4 @@ __all__ = [
     "Baseline",
     "Knowledge",
     "knowledge",
-    "pose_to_action",
 ]

@@ -13,7 +13,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from nbv.classifier.metrics import confidence_difference
-from nbv.geometry import axis_angle_to_quat, normalize_quat, quat_multiply
+from nbv.geometry import axis_angle_to_quat, quat_multiply
 
 
 class Knowledge(NamedTuple):
@@ -57,13 +57,6 @@ def knowledge(policy: str, observation: str = "deployable") -> Knowledge:
     return KNOWLEDGE[policy]
 
 
-def pose_to_action(env: Any, pose: np.ndarray) -> np.ndarray:
-    """The absolute-mode action that commands ``pose`` (inverse of ``action_to_pose``)."""
-    lo, hi = env.scene.box_lo_m, env.scene.box_hi_m
-    pos = np.clip(2.0 * (np.asarray(pose[:3]) - lo) / (hi - lo) - 1.0, -1.0, 1.0)
-    return np.concatenate([pos, normalize_quat(pose[3:7])]).astype(np.float32)
-
-
 class Baseline:
     """Base class: ``reset(info)`` at the start of each episode, then ``predict`` per step."""
 
@@ -95,14 +88,14 @@ class StartOnly(Baseline):
     name = "start_only"
 
     def next_action(self) -> np.ndarray:
-        return pose_to_action(self.env, self.start_pose)
+        return self.env.box.from_pose(self.start_pose)
 
 
 class RandomViews(Baseline):
     name = "random"
 
     def next_action(self) -> np.ndarray:
-        return pose_to_action(self.env, self.env.scene.sample_poses(self.rng, 1)[0])
+        return self.env.box.from_pose(self.env.scene.sample_poses(self.rng, 1)[0])
 
 
 class Sweep(Baseline):
@@ -113,7 +106,7 @@ class Sweep(Baseline):
             np.array([0.0, 0.0, 1.0]), 2.0 * np.pi * self.t / (self.steps + 1)
         )
         pose = np.concatenate([self.start_pose[:3], quat_multiply(turn, self.start_pose[3:7])])
-        return pose_to_action(self.env, pose)
+        return self.env.box.from_pose(pose)
 
 
 class _LookAhead(Baseline):
@@ -127,7 +120,7 @@ class _LookAhead(Baseline):
     def next_action(self) -> np.ndarray:
         env = self.env
         poses = env.scene.sample_poses(self.rng, self.candidates)
-        actions = [pose_to_action(env, pose) for pose in poses]
+        actions = [env.box.from_pose(pose) for pose in poses]
         best, best_score = actions[0], -np.inf
         for a in actions:
             seen = env.look_ahead(a)
