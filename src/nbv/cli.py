@@ -65,12 +65,12 @@ def cmd_config_keys(args: argparse.Namespace) -> None:
 
 # ----------------------------------------------------------------------------- objects
 def cmd_objects_export(args: argparse.Namespace) -> None:
-    from nbv.objects import export_object_set, make_object_set
+    import dataclasses
+
+    from nbv.objects import ObjectSet, export_object_set
 
     cfg = _load(args)
-    objects = make_object_set(
-        args.objects, frame=cfg.scene.objects.frame, mesh_scale=cfg.scene.objects.mesh_scale
-    )
+    objects = ObjectSet.from_config(dataclasses.replace(cfg.scene.objects, set=args.objects))
     paths = export_object_set(objects, Path(args.out))
     print(f"wrote {len(paths)} STL files (metres) to {args.out}")
 

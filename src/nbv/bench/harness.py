@@ -216,9 +216,9 @@ def bench_env(
 
 
 def _class_names(cfg: ExperimentConfig) -> list[str]:
-    from nbv.objects import make_object_set
+    from nbv.objects import ObjectSet
 
-    return list(make_object_set(cfg.scene.objects.set, count=cfg.scene.objects.count).names)
+    return list(ObjectSet.from_config(cfg.scene.objects).names)
 
 
 def _env_factory(

@@ -219,10 +219,10 @@ def generate_image_sets(
     workers: int | None = None,
 ) -> dict[str, Any]:
     """Generate (or finish) the image sets of ``run``; return the manifest."""
-    from nbv.objects import make_object_set
+    from nbv.objects import ObjectSet
 
     o = cfg.scene.objects
-    names = make_object_set(o.set, count=o.count, frame=o.frame, mesh_scale=o.mesh_scale).names
+    names = ObjectSet.from_config(o).names
     layout = Layout(RunLayout(run).images)
     total = n_chunks(cfg, len(names))
     for stale in layout.root.glob("*/.*.tmp"):  # left by a killed run: never a finished chunk

@@ -13,12 +13,15 @@ import json
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from nbv.errors import ConfigError, DataError
 from nbv.objects.mesh import TriangleMesh, boxes_to_mesh, read_mesh, write_stl
+
+if TYPE_CHECKING:
+    from nbv.config import ObjectsConfig
 
 __all__ = [
     "DEFAULT_COLOUR_RGBA",
@@ -121,6 +124,13 @@ class ObjectSet:
 
     def __len__(self) -> int:
         return len(self.names)
+
+    @classmethod
+    def from_config(cls, objects: ObjectsConfig) -> ObjectSet:
+        """The set ``scene.objects`` names (:func:`make_object_set` with its four keys)."""
+        return make_object_set(
+            objects.set, count=objects.count, frame=objects.frame, mesh_scale=objects.mesh_scale
+        )
 
 
 def make_object_set(

@@ -15,7 +15,7 @@ import numpy as np
 from nbv.config import SceneConfig
 from nbv.errors import ConfigError
 from nbv.geometry import normalize_quat, quat_angle_deg, sample_poses
-from nbv.objects import ObjectSet, TriangleMesh, make_object_set
+from nbv.objects import ObjectSet, TriangleMesh
 from nbv.sim.arm import Arm, PoseResult
 from nbv.sim.camera import Camera
 from nbv.sim.world import World
@@ -64,10 +64,7 @@ class Scene:
         self.mode = mode or cfg.mode
         if self.mode not in ("robot", "objects"):
             raise ConfigError(f"scene.mode: invalid value {self.mode!r} (allowed: robot, objects)")
-        o = cfg.objects
-        self.object_set = object_set or make_object_set(
-            o.set, count=o.count, frame=o.frame, mesh_scale=o.mesh_scale
-        )
+        self.object_set = object_set or ObjectSet.from_config(cfg.objects)
         self.world = World()
         try:
             self.camera = Camera(self.world, cfg.camera)

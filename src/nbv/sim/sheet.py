@@ -10,7 +10,7 @@ import numpy as np
 
 from nbv.config import SceneConfig, view_words
 from nbv.errors import ConfigError
-from nbv.objects import make_object_set
+from nbv.objects import ObjectSet
 from nbv.sim.scene import Scene, View
 
 
@@ -85,12 +85,7 @@ def contact_sheet(
 
     cam = dataclasses.replace(cfg.camera, size_px=size_px)
     cfg = dataclasses.replace(cfg, camera=cam)
-    objects = make_object_set(
-        cfg.objects.set,
-        count=cfg.objects.count,
-        frame=cfg.objects.frame,
-        mesh_scale=cfg.objects.mesh_scale,
-    )
+    objects = ObjectSet.from_config(cfg.objects)
     rng = np.random.default_rng(seed)
     with Scene(cfg, objects, mode="robot") as robot, Scene(cfg, objects, mode="objects") as alone:
         poses = sample_good_poses(robot, rng, n_poses)
