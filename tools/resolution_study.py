@@ -31,7 +31,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import statistics
 import subprocess
 import sys
@@ -353,6 +352,7 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     from nbv.config import load_config
+    from nbv.machine import processor_name
 
     root: Path = args.root
     root.mkdir(parents=True, exist_ok=True)
@@ -403,7 +403,7 @@ def main(argv: list[str] | None = None) -> int:
             "robot_pre": quick.classifier.finetune_epochs or quick.classifier.epochs,
         },
         "torch": torch.__version__,
-        "cpu": platform.processor() or platform.machine(),
+        "cpu": processor_name(),
         "cpu_count": os.cpu_count(),
         "command": " ".join([Path(sys.executable).name, *sys.argv]),
     }

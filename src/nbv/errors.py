@@ -16,3 +16,10 @@ class ConfigError(NbvError):
 
 class DataError(NbvError):
     """A missing, truncated or corrupted artefact (dataset chunk, checkpoint, ...)."""
+
+
+def first_line(exc: BaseException) -> str:
+    """The first line of an exception's message (its type's name when it has none), for a
+    one-line error that wraps it."""
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__

@@ -8,7 +8,6 @@ figure is about parallelism). Nothing here is asserted in unit tests: targets li
 from __future__ import annotations
 
 import os
-import platform
 import resource
 import statistics
 import time
@@ -19,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from nbv.config import ExperimentConfig, load_config, with_overrides
+from nbv.machine import machine_info
 from nbv.run import RunLayout
 
 
@@ -440,28 +440,6 @@ def bench_endurance(cfg: ExperimentConfig, steps: int, run: Path | None) -> dict
         "endurance_rss_mb_last": rss_mb(),
         "endurance_rss_growth_mb": rss_mb() - (samples[1] if len(samples) > 1 else samples[0]),
         "leaked_pybullet_clients": leaked,
-    }
-
-
-def machine_info() -> dict[str, Any]:
-    import gymnasium
-    import pybullet
-    import stable_baselines3
-    import torch
-
-    from nbv import __version__
-
-    return {
-        "nbv": __version__,
-        "platform": platform.platform(),
-        "cpu_count": os.cpu_count(),
-        "torch": torch.__version__,
-        "torch_threads_default": torch.get_num_threads(),
-        "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
-        "pybullet_api": pybullet.getAPIVersion(),
-        "gymnasium": gymnasium.__version__,
-        "stable_baselines3": stable_baselines3.__version__,
-        "numpy": np.__version__,
     }
 
 

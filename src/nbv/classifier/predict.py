@@ -24,7 +24,7 @@ import torch
 from torch import nn
 
 from nbv.classifier.basicnet import BasicNet, Unit, preprocess
-from nbv.errors import DataError
+from nbv.errors import DataError, first_line
 
 FastMode = Literal["auto", "reference", "fp32", "bf16"]
 FAST_MODES: tuple[str, ...] = ("auto", "reference", "fp32", "bf16")
@@ -135,9 +135,8 @@ def load_checkpoint(path: Path | str, map_location: str | torch.device = "cpu") 
         pickle.UnpicklingError,
         zipfile.BadZipFile,
     ) as exc:
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise DataError(
-            f"classifier checkpoint {str(path)!r} is truncated or corrupted ({first}); "
+            f"classifier checkpoint {str(path)!r} is truncated or corrupted ({first_line(exc)}); "
             "delete it and rerun the same command"
         ) from None
     if not isinstance(data, dict) or data.get("format") != CHECKPOINT_FORMAT or "model" not in data:
@@ -161,9 +160,8 @@ def model_from_checkpoint(data: dict[str, Any], path: Path | str = "<checkpoint>
         )
         model.load_state_dict(data["model"])
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise DataError(
-            f"classifier checkpoint {str(path)!r} does not match BasicNet ({first}); "
+            f"classifier checkpoint {str(path)!r} does not match BasicNet ({first_line(exc)}); "
             "delete it and rerun the same command"
         ) from None
     return model

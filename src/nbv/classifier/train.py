@@ -42,7 +42,7 @@ from nbv.classifier.predict import (
     resolve_device,
 )
 from nbv.config import ClassifierConfig
-from nbv.errors import DataError
+from nbv.errors import DataError, first_line
 from nbv.io import atomic_save_with, atomic_write_text
 
 HISTORY_COLUMNS = (
@@ -250,7 +250,7 @@ def train_classifier(
             torch.set_rng_state(state["torch_rng"])
         except (KeyError, RuntimeError, ValueError, TypeError) as exc:
             raise DataError(
-                f"classifier checkpoint {str(last_path)!r} cannot be resumed ({_first_line(exc)}); "
+                f"classifier checkpoint {str(last_path)!r} cannot be resumed ({first_line(exc)}); "
                 "delete it and rerun the same command"
             ) from None
         start_epoch = int(state["epoch"]) + 1
@@ -490,7 +490,7 @@ def _load_init_weights(model: BasicNet, path: Path) -> None:
         model.load_state_dict(data["model"])
     except RuntimeError as exc:
         raise DataError(
-            f"init checkpoint {str(path)!r} does not fit BasicNet ({_first_line(exc)})"
+            f"init checkpoint {str(path)!r} does not fit BasicNet ({first_line(exc)})"
         ) from None
 
 
@@ -525,8 +525,3 @@ def _history_csv(history: list[dict[str, float]]) -> str:
 
 def _fmt(v: float) -> str:
     return str(int(v)) if isinstance(v, int) else repr(float(v))
-
-
-def _first_line(exc: BaseException) -> str:
-    text = str(exc).strip()
-    return text.splitlines()[0] if text else type(exc).__name__

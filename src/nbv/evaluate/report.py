@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import base64
 import html
-import platform
 import re
 from pathlib import Path
 from typing import Any
@@ -14,31 +13,12 @@ import numpy as np
 
 from nbv import paper
 from nbv.io import atomic_write_text
+from nbv.machine import machine_info
 from nbv.paper import MODEL_LABELS
 from nbv.run import RunLayout
 
-
-def machine() -> dict[str, Any]:
-    import os
-
-    import torch
-
-    info = {
-        "platform": platform.platform(),
-        "processor": platform.processor() or platform.machine(),
-        "cpu_cores": os.cpu_count(),
-        "python": platform.python_version(),
-        "torch": torch.__version__,
-        "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
-    }
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                info["processor"] = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return info
+#: The machine section of the report: these keys of :func:`nbv.machine.machine_info`.
+MACHINE_KEYS = ("platform", "processor", "cpu_cores", "python", "torch", "cuda")
 
 
 def _load(path: Path) -> Any:
@@ -175,7 +155,8 @@ def build_markdown(run: Path, seeds: list[Path] | None = None) -> str:
             ),
             "",
         ]
-    mach = machine()
+    info = machine_info()
+    mach = {k: info[k] for k in MACHINE_KEYS}
     out += ["## 5. Machine", "", *[f"- {k}: {v}" for k, v in mach.items()], ""]
     return "\n".join(out) + "\n"
 

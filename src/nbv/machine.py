@@ -1,0 +1,46 @@
+"""What a number was measured on: one description of the machine for the report, the benchmark
+and the development tools."""
+
+from __future__ import annotations
+
+import os
+import platform
+from pathlib import Path
+from typing import Any
+
+
+def processor_name() -> str:
+    """The CPU's model name (``/proc/cpuinfo`` where there is one)."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def machine_info() -> dict[str, Any]:
+    """The machine and the versions of what nbv builds on."""
+    import gymnasium
+    import numpy as np
+    import pybullet
+    import stable_baselines3
+    import torch
+
+    from nbv import __version__
+
+    return {
+        "nbv": __version__,
+        "platform": platform.platform(),
+        "processor": processor_name(),
+        "cpu_cores": os.cpu_count(),
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "torch_threads_default": torch.get_num_threads(),
+        "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
+        "pybullet_api": pybullet.getAPIVersion(),
+        "gymnasium": gymnasium.__version__,
+        "stable_baselines3": stable_baselines3.__version__,
+        "numpy": np.__version__,
+    }
