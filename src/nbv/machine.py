@@ -20,17 +20,15 @@ def processor_name() -> str:
     return platform.processor() or platform.machine()
 
 
-def machine_info() -> dict[str, Any]:
-    """The machine and the versions of what nbv builds on."""
-    import gymnasium
+def machine_info(libraries: bool = True) -> dict[str, Any]:
+    """The machine and the versions of what nbv builds on (``libraries=False``: without the
+    simulator, Gymnasium and SB3, which the report does not need to import)."""
     import numpy as np
-    import pybullet
-    import stable_baselines3
     import torch
 
     from nbv import __version__
 
-    return {
+    info: dict[str, Any] = {
         "nbv": __version__,
         "platform": platform.platform(),
         "processor": processor_name(),
@@ -39,8 +37,14 @@ def machine_info() -> dict[str, Any]:
         "torch": torch.__version__,
         "torch_threads_default": torch.get_num_threads(),
         "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
-        "pybullet_api": pybullet.getAPIVersion(),
-        "gymnasium": gymnasium.__version__,
-        "stable_baselines3": stable_baselines3.__version__,
         "numpy": np.__version__,
     }
+    if libraries:
+        import gymnasium
+        import pybullet
+        import stable_baselines3
+
+        info["pybullet_api"] = pybullet.getAPIVersion()
+        info["gymnasium"] = gymnasium.__version__
+        info["stable_baselines3"] = stable_baselines3.__version__
+    return info

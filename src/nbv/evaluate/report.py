@@ -155,7 +155,7 @@ def build_markdown(run: Path, seeds: list[Path] | None = None) -> str:
             ),
             "",
         ]
-    info = machine_info()
+    info = machine_info(libraries=False)
     mach = {k: info[k] for k in MACHINE_KEYS}
     out += ["## 5. Machine", "", *[f"- {k}: {v}" for k, v in mach.items()], ""]
     return "\n".join(out) + "\n"
