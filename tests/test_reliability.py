@@ -246,8 +246,8 @@ def test_class_names_from_files_cannot_leave_the_output_folder(tiny_run: Path, t
 
 
 def test_report_escapes_names(tmp_path: Path):
+    from nbv.evaluate.report import write_report
     from nbv.run import open_run
-    from nbv.study import write_report
 
     run, _ = open_run(tmp_path / "<img src=x onerror=alert(1)>", "tiny")
     _, page = write_report(run)

@@ -238,7 +238,7 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
 
 
 def cmd_report(args: argparse.Namespace) -> None:
-    from nbv.study import write_report
+    from nbv.evaluate.report import write_report
 
     run, _ = _run(args)
     md, page = write_report(run, [Path(p) for p in args.seeds])

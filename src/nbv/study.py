@@ -226,13 +226,13 @@ def train_agent(
 ) -> dict[str, Any]:
     """Train one agent; ``n_envs`` (parallel environments) is an execution choice, not part of
     the run's config."""
-    from nbv.agent.sac import train_agent as _train
+    from nbv.agent.sac import train
 
     name, acfg = agent_config(cfg, agent, observation)
     if n_envs:
         acfg = with_overrides(acfg, f"agent.n_envs={n_envs}")
     t0 = time.perf_counter()
-    summary = _train(acfg, run, name, log=log)
+    summary = train(acfg, run, name, log=log)
     record_time(run, f"agent_{name}", time.perf_counter() - t0)
     return summary
 
@@ -425,29 +425,7 @@ def _best_pose_umap(
     plots.umap_embedding(probs, ep.true, list(names), path, title, seed=seed)
 
 
-# ----------------------------------------------------------------------------- report, reproduce
-def write_report(run: Path, seeds: list[Path] | None = None) -> tuple[Path, Path]:
-    import yaml
-
-    from nbv.evaluate.report import write_report as _write
-    from nbv.run import first_difference
-
-    mine = yaml.safe_load(RunLayout(run).config.read_text())
-    for other in seeds or []:
-        theirs_layout = RunLayout(other)
-        if not theirs_layout.evals.is_dir() or not theirs_layout.config.exists():
-            raise DataError(
-                f"--seeds: {str(other)!r} has no evaluation (run `nbv evaluate` there first)"
-            )
-        theirs = yaml.safe_load(theirs_layout.config.read_text())
-        diff = first_difference({**mine, "seed": 0}, {**theirs, "seed": 0})
-        if diff:
-            raise ConfigError(
-                f"--seeds: {str(other)!r} is not the same study with another seed ({diff})"
-            )
-    return _write(run, seeds)
-
-
+# ----------------------------------------------------------------------------- reproduce
 @dataclass(frozen=True)
 class Task:
     """One resumable stage of ``nbv reproduce`` after the image sets: ``kind`` is the stage,
@@ -577,6 +555,8 @@ def reproduce(cfg: ExperimentConfig, run: Path, jobs: int = 1) -> tuple[Path, Pa
     run_tasks(cfg, run, study_tasks(cfg), jobs)
     seconds = time.perf_counter() - t0
     record_time(run, f"reproduce_jobs{jobs}", seconds, RunLayout(run).wall_time)
+    from nbv.evaluate.report import write_report
+
     paths = write_report(run)
     log(f"[reproduce] done in {seconds:.0f} s (this call, jobs {jobs})")
     return paths

@@ -157,7 +157,7 @@ def run_validation(
     return float(means.mean()), means
 
 
-def train_agent(
+def train(
     cfg: ExperimentConfig, run: Path, name: str, log: Callable[[str], Any] = print
 ) -> dict[str, Any]:
     """Train (or resume) one agent; return the training summary."""

@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 
 from nbv import paper
+from nbv.errors import ConfigError, DataError
 from nbv.io import atomic_write_text
 from nbv.machine import machine_info
 from nbv.paper import MODEL_LABELS
@@ -356,9 +357,28 @@ def markdown_to_html(md: str, run: Path) -> str:
 
 
 def write_report(run: Path, seeds: list[Path] | None = None) -> tuple[Path, Path]:
-    """``seeds``: other run folders of the same study with other seeds (confidence intervals)."""
-    md = build_markdown(run, seeds)
+    """``report.md`` and ``report.html`` of ``run``. ``seeds``: other run folders of the same
+    study with other seeds (intervals over seeds); each must differ from ``run`` only in its
+    seed and have an evaluation."""
+    import yaml
+
+    from nbv.run import first_difference
+
     layout = RunLayout(run)
+    mine = yaml.safe_load(layout.config.read_text())
+    for other in seeds or []:
+        theirs_layout = RunLayout(other)
+        if not theirs_layout.evals.is_dir() or not theirs_layout.config.exists():
+            raise DataError(
+                f"--seeds: {str(other)!r} has no evaluation (run `nbv evaluate` there first)"
+            )
+        theirs = yaml.safe_load(theirs_layout.config.read_text())
+        diff = first_difference({**mine, "seed": 0}, {**theirs, "seed": 0})
+        if diff:
+            raise ConfigError(
+                f"--seeds: {str(other)!r} is not the same study with another seed ({diff})"
+            )
+    md = build_markdown(run, seeds)
     atomic_write_text(layout.report_md, md)
     atomic_write_text(layout.report_html, markdown_to_html(md, run))
     return layout.report_md, layout.report_html
