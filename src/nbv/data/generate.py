@@ -15,7 +15,6 @@ object, are resampled within the chunk and counted.
 from __future__ import annotations
 
 import functools
-import json
 import multiprocessing
 import time
 from collections.abc import Callable
@@ -25,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from nbv.config import ExperimentConfig, to_dict
+from nbv.config import ExperimentConfig
 from nbv.errors import ConfigError, DataError
 from nbv.io import (
     atomic_save_npy,
@@ -82,31 +81,27 @@ def split_of_poses(cfg: ExperimentConfig) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- one chunk (worker)
-_SCENE: tuple[str, Any] | None = None  # (key of the config it was built for, scene)
+_SCENE: tuple[Any, Any] | None = None  # (the config it was built for, scene)
 
 
-def _scene_for(cfg_dict: dict[str, Any]) -> Any:
+def _scene_for(cfg: ExperimentConfig) -> Any:
     """One scene (one PyBullet client) per process, built once per scene config."""
     global _SCENE
-    key = json.dumps([cfg_dict["scene"], sorted(cfg_dict["dataset"]["sets"])], sort_keys=True)
+    key = (cfg.scene, frozenset(cfg.dataset.sets))
     if _SCENE is None or _SCENE[0] != key:
-        from nbv.config import ExperimentConfig, from_dict
         from nbv.sim.scene import Scene
 
         if _SCENE is not None:
             _SCENE[1].close()
-        cfg = from_dict(ExperimentConfig, cfg_dict)
         mode = "robot" if "robot" in cfg.dataset.sets else "objects"
         _SCENE = (key, Scene(cfg.scene, mode=mode))
     return _SCENE[1]
 
 
-def generate_chunk(cfg_dict: dict[str, Any], root: str, chunk: int) -> dict[str, int]:
-    """Generate and write one chunk; return its resampling counts."""
-    from nbv.config import ExperimentConfig, from_dict
-
-    cfg = from_dict(ExperimentConfig, cfg_dict)
-    scene = _scene_for(cfg_dict)
+def generate_chunk(cfg: ExperimentConfig, root: str, chunk: int) -> dict[str, int]:
+    """Generate and write one chunk; return its resampling counts (``cfg`` is a frozen
+    dataclass: it goes to the workers as it is)."""
+    scene = _scene_for(cfg)
     layout = Layout(Path(root))
     n_cls = scene.n_classes
     per = poses_per_chunk(cfg, n_cls)
@@ -228,7 +223,6 @@ def generate_image_sets(
     for stale in layout.root.glob("*/.*.tmp"):  # left by a killed run: never a finished chunk
         stale.unlink(missing_ok=True)
     todo = [c for c in range(total) if not chunk_done(layout, c)]
-    cfg_dict = to_dict(cfg)
     started = time.perf_counter()
     n_workers = min(workers or cfg.dataset.workers, max(1, len(todo)))
     done = total - len(todo)
@@ -237,7 +231,7 @@ def generate_image_sets(
     if todo:
         if n_workers <= 1:
             for c in todo:
-                generate_chunk(cfg_dict, str(layout.root), c)
+                generate_chunk(cfg, str(layout.root), c)
                 done += 1
                 if progress:
                     progress(done, total)
@@ -246,7 +240,7 @@ def generate_image_sets(
             # SIGTERM) terminates the workers at once; a chunk cut short leaves only a
             # temporary file, removed above on the next run
             ctx = multiprocessing.get_context("spawn")
-            work = functools.partial(generate_chunk, cfg_dict, str(layout.root))
+            work = functools.partial(generate_chunk, cfg, str(layout.root))
             with ctx.Pool(n_workers) as pool:
                 for _ in pool.imap_unordered(work, todo):
                     done += 1
