@@ -388,8 +388,8 @@ def test_batched_vec_env_matches_subprocess_envs_and_trains(tiny_run: Path):
     from stable_baselines3 import SAC
     from stable_baselines3.common.vec_env import SubprocVecEnv
 
-    from nbv.agent.sac import make_env_fn, make_vec_env
     from nbv.config import load_config, with_overrides
+    from nbv.env.factory import make_env_fn, make_vec_env
 
     # on the CPU: a batched forward on a GPU may differ from batch-1 forwards in the last bits
     cfg = with_overrides(

@@ -18,11 +18,11 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 
 from nbv import paper
 from nbv.config import ExperimentConfig, save_config
+from nbv.env.factory import make_vec_env, vec_env_kind
 from nbv.errors import ConfigError, DataError
 from nbv.io import (
     atomic_save_npz,
@@ -43,59 +43,6 @@ def learning_starts(cfg: ExperimentConfig, n_classes: int) -> int:
         if cfg.agent.learning_starts >= 0
         else paper.SAC.learning_starts_per_class * n_classes
     )
-
-
-def make_env_fn(
-    cfg: ExperimentConfig, run: Path | None, seed: int, threads: int = 1, deferred: bool = False
-) -> Callable[[], gym.Env]:
-    """A picklable factory for one environment (for SubprocVecEnv workers too): monitored, or
-    with its classification deferred to a :class:`~nbv.env.BatchedVecEnv` if ``deferred``."""
-
-    def _init() -> gym.Env:
-        import torch
-        from stable_baselines3.common.monitor import Monitor
-
-        from nbv.env import DeferredClassifier, NextBestViewEnv
-
-        if threads > 0:
-            torch.set_num_threads(threads)
-        if deferred:
-            env = NextBestViewEnv(cfg, classifier=DeferredClassifier(), threads=threads)
-            env.begin_reset(seed=seed)  # seeds the env's generator; the vec env resets again
-            return env
-        env = NextBestViewEnv(cfg, run=run, threads=threads)
-        env.reset(seed=seed)
-        return Monitor(env)
-
-    return _init
-
-
-def vec_env_kind(cfg: ExperimentConfig) -> str:
-    """``subprocess`` or ``batched`` (``agent.vec_env``; ``auto``: batched when the classifier
-    runs on CUDA, where one batched forward costs about what one image costs)."""
-    kind = cfg.agent.vec_env
-    if kind == "auto":
-        from nbv.classifier.predict import resolve_device
-
-        kind = "batched" if resolve_device(cfg.classifier.device).type == "cuda" else "subprocess"
-    return kind
-
-
-def make_vec_env(cfg: ExperimentConfig, run: Path, seed: int) -> Any:
-    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor
-
-    n = cfg.agent.n_envs
-    # one torch thread everywhere: with 2, OpenMP threads wait on each other whenever the other
-    # core is busy (a SAC step became >6x slower), and the [64, 64] MLP and a batch-1 CNN forward
-    # gain little from a second thread anyway (docs/PERFORMANCE.md)
-    if n > 1 and vec_env_kind(cfg) == "batched":
-        from nbv.env import BatchedVecEnv
-        from nbv.env.nbv_env import load_classifier
-
-        fns = [make_env_fn(cfg, run, seed + 1000 * i, 1, deferred=True) for i in range(n)]
-        return VecMonitor(BatchedVecEnv(fns, load_classifier(cfg, None, run, threads=1)))
-    fns = [make_env_fn(cfg, run, seed + 1000 * i, threads=1) for i in range(n)]
-    return SubprocVecEnv(fns, start_method="spawn") if n > 1 else DummyVecEnv(fns)
 
 
 def validation_starts(cfg: ExperimentConfig, n_classes: int, path: Path) -> dict[str, np.ndarray]:

@@ -7,6 +7,7 @@ figure is about parallelism). Nothing here is asserted in unit tests: targets li
 
 from __future__ import annotations
 
+import functools
 import os
 import resource
 import statistics
@@ -181,19 +182,18 @@ def bench_env(
     ``reachable`` actions (picked at random). ``batched``: a :class:`~nbv.env.BatchedVecEnv`
     (workers render, this process classifies all views in one forward). The median rate of
     ``repeats`` consecutive stretches of ``steps / repeats`` steps."""
-    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
-
-    from nbv.env import BatchedVecEnv
+    from nbv.env.factory import make_vec_env
 
     ecfg = with_overrides(cfg, f"scene.mode={mode}")
-    fns = [_env_factory(ecfg, run, i, deferred=batched) for i in range(n_envs)]
-    if batched:
-        n = len(_class_names(ecfg))
-        vec: Any = BatchedVecEnv(fns, _Model.make(ecfg, n, ecfg.classifier.inference, run))
-    elif n_envs > 1:
-        vec = SubprocVecEnv(fns, start_method="spawn")
-    else:
-        vec = DummyVecEnv(fns)
+    vec = make_vec_env(
+        ecfg,
+        run,
+        0,
+        n=n_envs,
+        kind="batched" if batched else "subprocess",
+        classifier=_bench_classifier(ecfg, run),
+        monitor=False,
+    )
     try:
         vec.reset()
         rng = np.random.default_rng(0)
@@ -221,28 +221,19 @@ def _class_names(cfg: ExperimentConfig) -> list[str]:
     return list(ObjectSet.from_config(cfg.scene.objects).names)
 
 
-def _env_factory(
-    cfg: ExperimentConfig, run: Path | None, rank: int, deferred: bool = False
-) -> Callable[[], Any]:
-    if deferred:  # the agents' factory: its deferred env needs no classifier of its own
-        from nbv.agent.sac import make_env_fn
+def _bench_classifier(cfg: ExperimentConfig, run: Path | None) -> Callable[[], Any]:
+    """A picklable factory of the benchmark's classifier (the run's M(S_objects), else an
+    untrained BasicNet of the same shape)."""
+    return functools.partial(
+        _Model.make, cfg, len(_class_names(cfg)), cfg.classifier.inference, run
+    )
 
-        return make_env_fn(cfg, run, rank, threads=1, deferred=True)
 
-    def make() -> Any:
-        import torch
+def _one_env(cfg: ExperimentConfig, run: Path | None, seed: int = 0) -> Any:
+    """One env in this process with the benchmark's classifier, reset with ``seed``."""
+    from nbv.env.factory import make_env_fn
 
-        from nbv.env import NextBestViewEnv
-
-        torch.set_num_threads(1)
-        n = len(_class_names(cfg))
-        env = NextBestViewEnv(
-            cfg, classifier=_Model.make(cfg, n, cfg.classifier.inference, run), threads=1
-        )
-        env.reset(seed=rank)
-        return env
-
-    return make
+    return make_env_fn(cfg, run, seed, classifier=_bench_classifier(cfg, run), monitor=False)()
 
 
 def bench_agreement(cfg: ExperimentConfig, run: Path) -> dict[str, Any]:
@@ -272,7 +263,7 @@ def bench_env_step_breakdown(
     """One env in this process, robot mode, on ``reachable`` actions (each step then moves,
     renders and classifies): median step time, to set beside the sum of its parts. Also the mean
     step time on uniformly random actions, of which most are refused as unreachable."""
-    env = _env_factory(with_overrides(cfg, "scene.mode=robot"), run, 0)()
+    env = _one_env(with_overrides(cfg, "scene.mode=robot"), run)
     try:
         rng = np.random.default_rng(0)
         env.reset(seed=0)
@@ -382,7 +373,7 @@ def bench_training_loop(cfg: ExperimentConfig, steps: int, run: Path | None) -> 
     from stable_baselines3 import SAC
 
     torch.set_num_threads(1)
-    env = _env_factory(with_overrides(cfg, "scene.mode=objects"), run, 0)()
+    env = _one_env(with_overrides(cfg, "scene.mode=objects"), run)
     try:
         a = cfg.agent
         model = SAC(
@@ -412,7 +403,7 @@ def bench_endurance(cfg: ExperimentConfig, steps: int, run: Path | None) -> dict
         with open("/proc/self/statm") as fh:
             return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
 
-    env = _env_factory(with_overrides(cfg, "scene.mode=objects"), run, 0)()
+    env = _one_env(with_overrides(cfg, "scene.mode=objects"), run)
     rng = np.random.default_rng(0)
     samples = []
     t = time.perf_counter()
@@ -429,7 +420,7 @@ def bench_endurance(cfg: ExperimentConfig, steps: int, run: Path | None) -> dict
     p = import_pybullet()
     ids = []
     for k in range(20):
-        e = _env_factory(with_overrides(cfg, "scene.mode=objects"), run, k)()
+        e = _one_env(with_overrides(cfg, "scene.mode=objects"), run, k)
         ids.append(e.unwrapped.scene.world.id if hasattr(e, "unwrapped") else e.scene.world.id)
         e.close()
     leaked = sum(1 for i in ids if p.isConnected(physicsClientId=i))

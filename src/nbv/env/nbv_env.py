@@ -13,7 +13,8 @@ from gymnasium import spaces
 from nbv.classifier.metrics import confidence_difference, fuse_probabilities
 from nbv.config import ExperimentConfig, load_config
 from nbv.env.action_box import ActionBox
-from nbv.errors import ConfigError, DataError
+from nbv.env.factory import load_classifier
+from nbv.errors import ConfigError
 from nbv.geometry import normalize_quat, quat_angle_deg, quat_multiply, rotvec_to_quat
 from nbv.sim.scene import PoseResult, Scene, SceneState, View
 
@@ -469,35 +470,3 @@ class NextBestViewEnv(gym.Env):
 
     def close(self) -> None:
         self.scene.close()
-
-
-def load_classifier(
-    cfg: ExperimentConfig, classifier: Any, run: str | Path | None, threads: int
-) -> Any:
-    """``classifier`` if it is a model; else a Predictor for that checkpoint path, or for the
-    run's ``classifiers/<env.classifier>/best.pt`` when None (device and fast path from ``cfg``)."""
-    if classifier is not None and not isinstance(classifier, (str, Path)):
-        if not hasattr(classifier, "predict_proba"):
-            raise TypeError("classifier must have predict_proba(images) -> probabilities")
-        return classifier
-    from nbv.classifier import Predictor
-
-    if classifier is None:
-        if run is None:
-            raise ConfigError(
-                "env: give a classifier (a checkpoint path or a model) or the run folder that has one"
-            )
-        from nbv.run import RunLayout
-
-        classifier = RunLayout(Path(run)).classifier(cfg.env.classifier).best
-        if not Path(classifier).exists():
-            raise DataError(
-                f"env.classifier {cfg.env.classifier!r} is not trained in {str(run)!r} ({classifier} missing): "
-                f"run `nbv classifier train --model {cfg.env.classifier} --run {run}` first"
-            )
-    return Predictor.from_checkpoint(
-        classifier,
-        device=cfg.classifier.device,
-        fast=cfg.classifier.inference,
-        threads=threads,
-    )
