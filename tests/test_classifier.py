@@ -34,7 +34,7 @@ from nbv.classifier import (
     preprocess,
     train_classifier,
 )
-from nbv.classifier.predict import load_checkpoint
+from nbv.classifier.checkpoint import load_checkpoint
 from nbv.config import ClassifierConfig
 from nbv.errors import DataError
 

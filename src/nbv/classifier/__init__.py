@@ -10,6 +10,7 @@ from nbv.classifier.basicnet import (
     count_layers,
     preprocess,
 )
+from nbv.classifier.checkpoint import load_checkpoint
 from nbv.classifier.metrics import (
     accuracy,
     confidence_difference,
@@ -23,7 +24,6 @@ from nbv.classifier.predict import (
     bf16_is_fast,
     cpu_has_fast_bf16,
     fold_batchnorm,
-    load_checkpoint,
     resolve_device,
 )
 from nbv.classifier.train import TrainResult, augment_batch, train_classifier

@@ -13,8 +13,6 @@ from __future__ import annotations
 
 import contextlib
 import copy
-import pickle
-import zipfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Literal
@@ -23,15 +21,11 @@ import numpy as np
 import torch
 from torch import nn
 
-from nbv.classifier.basicnet import BasicNet, Unit, preprocess
-from nbv.errors import DataError, first_line
+from nbv.classifier.basicnet import Unit, preprocess
+from nbv.classifier.checkpoint import load_checkpoint, model_from_checkpoint
 
 FastMode = Literal["auto", "reference", "fp32", "bf16"]
 FAST_MODES: tuple[str, ...] = ("auto", "reference", "fp32", "bf16")
-
-#: Marks a file as one of ours, so a foreign ``.pt`` gives a clear error instead of a KeyError.
-CHECKPOINT_FORMAT = "nbv.classifier/1"
-
 
 # ----------------------------------------------------------------------------- devices
 
@@ -115,56 +109,6 @@ def _fold_conv_bn(conv: nn.Conv2d, bn: nn.BatchNorm2d) -> nn.Conv2d:
         assert fused.bias is not None
         fused.bias.copy_(beta + (old_bias - bn.running_mean) * scale)
     return fused
-
-
-# ----------------------------------------------------------------------------- checkpoints
-
-
-def load_checkpoint(path: Path | str, map_location: str | torch.device = "cpu") -> dict[str, Any]:
-    """Read one of our checkpoints; any damage becomes a one-line :class:`DataError`."""
-    path = Path(path)
-    if not path.is_file():
-        raise DataError(f"classifier checkpoint {str(path)!r} does not exist")
-    try:
-        data = torch.load(path, map_location=map_location, weights_only=True)
-    except (
-        RuntimeError,
-        EOFError,
-        OSError,
-        ValueError,
-        pickle.UnpicklingError,
-        zipfile.BadZipFile,
-    ) as exc:
-        raise DataError(
-            f"classifier checkpoint {str(path)!r} is truncated or corrupted ({first_line(exc)}); "
-            "delete it and rerun the same command"
-        ) from None
-    if not isinstance(data, dict) or data.get("format") != CHECKPOINT_FORMAT or "model" not in data:
-        raise DataError(
-            f"{str(path)!r} is not an nbv classifier checkpoint (format {CHECKPOINT_FORMAT}); "
-            "delete it and rerun the same command"
-        )
-    return data
-
-
-def model_from_checkpoint(data: dict[str, Any], path: Path | str = "<checkpoint>") -> BasicNet:
-    """Rebuild the BasicNet a checkpoint describes and load its weights."""
-    try:
-        arch = data["architecture"]
-        model = BasicNet(
-            n_classes=int(arch["n_classes"]),
-            head=str(arch["head"]),
-            width=float(arch["width"]),
-            in_channels=int(arch["in_channels"]),
-            image_size_px=int(arch["image_size_px"]),
-        )
-        model.load_state_dict(data["model"])
-    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
-        raise DataError(
-            f"classifier checkpoint {str(path)!r} does not match BasicNet ({first_line(exc)}); "
-            "delete it and rerun the same command"
-        ) from None
-    return model
 
 
 # ----------------------------------------------------------------------------- predictor

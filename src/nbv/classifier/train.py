@@ -18,7 +18,6 @@ are loaded, the optimiser and schedule start fresh.
 
 from __future__ import annotations
 
-import dataclasses
 import io
 import math
 import sys
@@ -34,16 +33,17 @@ import torch.nn.functional as F
 from torch import nn
 
 from nbv.classifier.basicnet import BasicNet, preprocess, white_normalised
-from nbv.classifier.predict import (
-    CHECKPOINT_FORMAT,
-    autocast_context,
-    bf16_is_fast,
+from nbv.classifier.checkpoint import (
+    check_resumable,
     load_checkpoint,
-    resolve_device,
+    load_init_weights,
+    model_payload,
+    save,
 )
+from nbv.classifier.predict import autocast_context, bf16_is_fast, resolve_device
 from nbv.config import ClassifierConfig
 from nbv.errors import DataError, first_line
-from nbv.io import atomic_save_with, atomic_write_text
+from nbv.io import atomic_write_text
 
 HISTORY_COLUMNS = (
     "epoch",
@@ -53,25 +53,6 @@ HISTORY_COLUMNS = (
     "val_loss",
     "val_accuracy",
     "seconds",
-)
-
-#: Settings that must match for ``last.pt`` to be continued (``epochs`` may grow; device may change).
-_RESUME_KEYS = (
-    "n_classes",
-    "head",
-    "width",
-    "batch_size",
-    "lr",
-    "weight_decay",
-    "lr_step_epochs",
-    "lr_gamma",
-    "rotation_deg",
-    "hflip",
-    "seed",
-    "n_train",
-    "n_val",
-    "image_shape",
-    "finetune",
 )
 
 
@@ -241,7 +222,7 @@ def train_classifier(
     best: dict[str, Any] | None = None  # the best epoch's payload, kept in last.pt too
     if last_path.exists():
         state = load_checkpoint(last_path)
-        _check_resumable(state, recipe, last_path, out_dir)
+        check_resumable(state, recipe, last_path, out_dir)
         try:
             model.load_state_dict(state["model"])
             optimiser.load_state_dict(state["optimiser"])
@@ -262,7 +243,7 @@ def train_classifier(
         log(f"resuming {last_path} after epoch {start_epoch - 1} (best {best_acc:.4f})")
         _restore_best(best_path, best, last_path, log)
     elif init_checkpoint is not None:
-        _load_init_weights(model, Path(init_checkpoint))
+        load_init_weights(model, Path(init_checkpoint))
         log(f"fine-tuning from {init_checkpoint}")
 
     arch = model.architecture()
@@ -295,9 +276,9 @@ def train_classifier(
 
             if val_acc > best_acc:
                 best_acc, best_epoch, bad_epochs = val_acc, epoch, 0
-                best = _model_payload(model, arch, names, cfg, seed)
+                best = model_payload(model, arch, names, cfg, seed)
                 best.update(epoch=epoch, val_accuracy=val_acc)
-                _save(best_path, best)
+                save(best_path, best)
             else:
                 bad_epochs += 1
             stopped_early = cfg.patience > 0 and bad_epochs >= cfg.patience
@@ -320,7 +301,7 @@ def train_classifier(
             writer.add_scalar("lr", lr, epoch)
             writer.flush()
 
-            last = _model_payload(model, arch, names, cfg, seed)
+            last = model_payload(model, arch, names, cfg, seed)
             last.update(
                 epoch=epoch,
                 recipe=recipe,
@@ -336,7 +317,7 @@ def train_classifier(
                 stopped_early=stopped_early,
                 best=best,
             )
-            _save(last_path, last)
+            save(last_path, last)
             log(
                 f"epoch {epoch}/{epochs_total}: train loss {train_loss:.4f} acc {train_acc:.4f}, "
                 f"val loss {val_loss:.4f} acc {val_acc:.4f} (best {best_acc:.4f} @ {best_epoch}), "
@@ -361,8 +342,6 @@ def _restore_best(
     best_path: Path, best: dict[str, Any] | None, last_path: Path, log: Callable[[str], Any]
 ) -> None:
     """A missing or damaged ``best.pt`` is written again from the copy of it in ``last.pt``."""
-    from nbv.classifier.predict import load_checkpoint
-
     try:
         load_checkpoint(best_path)
         return
@@ -373,7 +352,7 @@ def _restore_best(
             f"{str(best_path)!r} is missing or damaged and {str(last_path)!r} (an older nbv's) has "
             f"no copy of it: delete {str(last_path)!r} too and rerun to train this model again"
         )
-    _save(best_path, best)
+    save(best_path, best)
     log(f"restored {best_path} from {last_path}")
 
 
@@ -456,63 +435,6 @@ def _check_split(name: str, images: ImageSource, labels: np.ndarray, n_classes: 
     if len(y) and (y.min() < 0 or y.max() >= n_classes):
         raise DataError(f"{name} labels must be in [0, {n_classes}) (got {y.min()}..{y.max()})")
     return np.ascontiguousarray(y)
-
-
-def _check_resumable(
-    state: dict[str, Any], recipe: dict[str, Any], path: Path, out_dir: Path
-) -> None:
-    old = state.get("recipe")
-    if not isinstance(old, dict):
-        raise DataError(
-            f"{str(path)!r} is not a resumable training checkpoint; delete it and rerun the same command"
-        )
-    for key in _RESUME_KEYS:
-        if old.get(key) != recipe[key]:
-            raise DataError(
-                f"{str(path)!r} belongs to a run with {key}={old.get(key)!r} (now {recipe[key]!r}); "
-                f"use another output folder or delete {str(out_dir)!r} to start over"
-            )
-
-
-def _load_init_weights(model: BasicNet, path: Path) -> None:
-    data = load_checkpoint(path)
-    ours, theirs = model.architecture(), dict(data.get("architecture") or {})
-    keys = ["n_classes", "head", "width", "in_channels"] + (
-        ["image_size_px"] if model.head == "code" else []
-    )
-    for key in keys:
-        if theirs.get(key) != ours[key]:
-            raise DataError(
-                f"init checkpoint {str(path)!r} has {key}={theirs.get(key)!r}, "
-                f"this run needs {ours[key]!r}"
-            )
-    try:
-        model.load_state_dict(data["model"])
-    except RuntimeError as exc:
-        raise DataError(
-            f"init checkpoint {str(path)!r} does not fit BasicNet ({first_line(exc)})"
-        ) from None
-
-
-def _model_payload(
-    model: BasicNet, arch: dict[str, object], names: list[str], cfg: ClassifierConfig, seed: int
-) -> dict[str, Any]:
-    """The part of a checkpoint :meth:`Predictor.from_checkpoint` needs to rebuild the model."""
-    return {
-        "format": CHECKPOINT_FORMAT,
-        "architecture": dict(arch),
-        # cloned: the payload of the best epoch is kept (in last.pt) while training goes on
-        "model": {
-            k: v.detach().to("cpu").contiguous().clone() for k, v in model.state_dict().items()
-        },
-        "class_names": list(names),
-        "config": dataclasses.asdict(cfg),
-        "seed": int(seed),
-    }
-
-
-def _save(path: Path, payload: dict[str, Any]) -> None:
-    atomic_save_with(path, lambda tmp: torch.save(payload, tmp))
 
 
 def _history_csv(history: list[dict[str, float]]) -> str:
