@@ -27,7 +27,6 @@ from nbv.errors import ConfigError, DataError
 from nbv.io import (
     atomic_save_npz,
     atomic_save_with,
-    atomic_write_csv,
     atomic_write_json,
     file_sha256,
     read_json,
@@ -110,10 +109,10 @@ def train(
     """Train (or resume) one agent; return the training summary."""
     import torch
     from stable_baselines3 import SAC
-    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.callbacks import CallbackList
 
+    from nbv.agent.callbacks import Checkpoints, ProgressBar, Validation
     from nbv.env import NextBestViewEnv
-    from nbv.evaluate.plots import validation_curves
 
     layout = RunLayout(run)
     files = layout.agent(name)
@@ -190,89 +189,42 @@ def train(
         if init is not None:
             model.set_parameters(str(init), exact_match=True, device=model.device)
             log(f"[{name}] initialised from {init}")
-    best = max((r["mean_cdiff"] for r in rows), default=-np.inf)
     t_start = time.perf_counter()
     steps_at_start = model.num_timesteps
     seconds_before = float(state["seconds"]) if state else 0.0
-
-    def save_checkpoint(at_starts: bool) -> None:
-        seconds = seconds_before + time.perf_counter() - t_start
-        write_checkpoint(out, model, rows, seconds, at_starts)
-
-    def validate() -> None:
-        nonlocal best
-        mean, per_object = run_validation(model, val_env, starts, a.val_steps)
-        rows.append(
-            {
-                "step": model.num_timesteps,
-                "mean_cdiff": mean,
-                **{f"cdiff_{k}": float(v) for k, v in enumerate(per_object)},
-            }
-        )
-        if getattr(model, "_logger", None) is not None:  # no logger before learn() (resumed, done)
-            model.logger.record("validation/mean_cdiff", mean)
-        atomic_write_csv(files.validation, rows)
-        if mean > best:
-            best = mean
-            atomic_save_with(files.best, lambda p: model.save(p))
-        log(
-            f"[{name}] step {model.num_timesteps}: validation mean C_diff {mean:+.3f} (best {best:+.3f})"
-        )
-
-    class Hooks(BaseCallback):
-        def __init__(self) -> None:
-            super().__init__()
-            self.next_val = _next_multiple(model.num_timesteps, a.val_every_steps)
-            self.next_ckpt = _next_multiple(model.num_timesteps, a.checkpoint_every_steps)
-            self.at_starts = True  # learn() begins with every env at an episode's start
-            from tqdm import tqdm
-
-            self.bar = tqdm(
-                total=a.total_steps,
-                initial=model.num_timesteps,
-                desc=f"agent {name}",
-                unit="step",
-                disable=None,
-            )
-
-        def _on_step(self) -> bool:
-            self.bar.update(self.training_env.num_envs)
-            self.at_starts = bool(np.all(self.locals["dones"]))  # every env begins an episode
-            if self.num_timesteps >= self.next_val:
-                validate()
-                self.next_val += a.val_every_steps
-            return True
-
-        def _on_rollout_start(self) -> None:
-            # after the gradient steps of the last rollout, where a resumed learn() begins;
-            # preferably where every env has just started an episode (then the resume is exact)
-            due = self.num_timesteps >= self.next_ckpt
-            late = self.num_timesteps >= self.next_ckpt + self.training_env.num_envs * (
-                cfg.env.steps_per_episode
-            )
-            if due and (self.at_starts or late):
-                save_checkpoint(self.at_starts)
-                self.next_ckpt = _next_multiple(self.num_timesteps, a.checkpoint_every_steps)
-
-        def _on_training_end(self) -> None:
-            self.bar.close()
-
+    validation = Validation(
+        lambda m: run_validation(m, val_env, starts, a.val_steps),
+        a.val_every_steps,
+        files,
+        rows,
+        log,
+    )
+    checkpoints = Checkpoints(
+        write_checkpoint,
+        out,
+        a.checkpoint_every_steps,
+        cfg.env.steps_per_episode,
+        rows,
+        lambda: seconds_before + time.perf_counter() - t_start,
+    )
     remaining = a.total_steps - model.num_timesteps
     try:
         if remaining > 0:
+            bar = ProgressBar(a.total_steps, model.num_timesteps, f"agent {name}")
             model.learn(
                 remaining,
-                callback=Hooks(),
+                callback=CallbackList([bar, validation, checkpoints]),
                 reset_num_timesteps=False,
                 tb_log_name="sac",
                 progress_bar=False,
             )
         if not rows or rows[-1]["step"] != model.num_timesteps:
-            validate()
-        save_checkpoint(False)  # the last one: nothing resumes from it
+            validation.validate(model)
+        checkpoints.save(model, at_starts=False)  # the last one: nothing resumes from it
     finally:
         vec.close()
         val_env.close()
+    best = validation.best
     seconds = seconds_before + time.perf_counter() - t_start
     summary = {
         "agent": name,
@@ -291,13 +243,7 @@ def train(
         "vec_env": vec_env_kind(cfg) if a.n_envs > 1 else "single",
     }
     atomic_write_json(files.training, summary)
-    validation_curves(run)
     return summary
-
-
-def _next_multiple(step: int, every: int) -> int:
-    """The first multiple of ``every`` after ``step`` (when the next validation or checkpoint is due)."""
-    return (step // every + 1) * every
 
 
 def _finished(out: Path, cfg: ExperimentConfig) -> dict[str, Any] | None:

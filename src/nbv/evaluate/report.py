@@ -378,6 +378,9 @@ def write_report(run: Path, seeds: list[Path] | None = None) -> tuple[Path, Path
             raise ConfigError(
                 f"--seeds: {str(other)!r} is not the same study with another seed ({diff})"
             )
+    from nbv.evaluate.plots import validation_curves
+
+    validation_curves(run)  # every agent's curve in one figure (None without agents)
     md = build_markdown(run, seeds)
     atomic_write_text(layout.report_md, md)
     atomic_write_text(layout.report_html, markdown_to_html(md, run))

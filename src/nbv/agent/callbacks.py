@@ -1,0 +1,139 @@
+"""The agent's training hooks as stable-baselines3 callbacks: validation with best-model keeping,
+resumable checkpoints (with the replay buffer) at episode boundaries, and a progress bar."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback
+
+from nbv.io import atomic_save_with, atomic_write_csv
+from nbv.run import AgentFiles
+
+
+def next_multiple(step: int, every: int) -> int:
+    """The first multiple of ``every`` after ``step`` (when the next validation or checkpoint is due)."""
+    return (step // every + 1) * every
+
+
+class Validation(BaseCallback):
+    """Every ``every`` steps: ``validate(model)`` runs the paper's validation (deterministic
+    episodes from the fixed starts). Each result is a row of ``validation.csv`` and a TensorBoard
+    scalar; a new best mean C_diff saves the model as ``best_model.zip``.
+
+    ``rows`` are the rows so far (a resumed run passes the checkpoint's); the list is shared with
+    :class:`Checkpoints`, which stores it. ``run_validation(model) -> (mean, per_object)``."""
+
+    def __init__(
+        self,
+        run_validation: Callable[[Any], tuple[float, np.ndarray]],
+        every: int,
+        files: AgentFiles,
+        rows: list[dict[str, Any]],
+        log: Callable[[str], Any],
+    ) -> None:
+        super().__init__()
+        self.run_validation = run_validation
+        self.every = every
+        self.files = files
+        self.rows = rows
+        self.log = log
+        self.best = max((r["mean_cdiff"] for r in rows), default=-np.inf)
+        self.next_due = 0
+
+    def _init_callback(self) -> None:
+        self.next_due = next_multiple(self.model.num_timesteps, self.every)
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps >= self.next_due:
+            self.validate(self.model)
+            self.next_due += self.every
+        return True
+
+    def validate(self, model: Any) -> None:
+        """Validate ``model`` now (also after ``learn()``, for the final row)."""
+        mean, per_object = self.run_validation(model)
+        self.rows.append(
+            {
+                "step": model.num_timesteps,
+                "mean_cdiff": mean,
+                **{f"cdiff_{k}": float(v) for k, v in enumerate(per_object)},
+            }
+        )
+        if getattr(model, "_logger", None) is not None:  # no logger before learn() (resumed, done)
+            model.logger.record("validation/mean_cdiff", mean)
+        atomic_write_csv(self.files.validation, self.rows)
+        if mean > self.best:
+            self.best = mean
+            atomic_save_with(self.files.best, lambda p: model.save(p))
+        self.log(
+            f"[{self.files.dir.name}] step {model.num_timesteps}: validation mean C_diff "
+            f"{mean:+.3f} (best {self.best:+.3f})"
+        )
+
+
+class Checkpoints(BaseCallback):
+    """A resumable checkpoint (``write(out, model, rows, seconds, at_starts)``) after a rollout's
+    gradient steps, where a resumed ``learn()`` begins: the first such point on or after every
+    ``every`` steps at which every env has just begun an episode (then the resume is exact). If
+    episodes do not end together, it waits at most one episode per env and is then taken anyway.
+    ``seconds()`` is the training wall time so far."""
+
+    def __init__(
+        self,
+        write: Callable[[Path, Any, list[dict[str, Any]], float, bool], None],
+        out: Path,
+        every: int,
+        steps_per_episode: int,
+        rows: list[dict[str, Any]],
+        seconds: Callable[[], float],
+    ) -> None:
+        super().__init__()
+        self.write = write
+        self.out = out
+        self.every = every
+        self.steps_per_episode = steps_per_episode
+        self.rows = rows
+        self.seconds = seconds
+        self.next_due = 0
+        self.at_starts = True  # learn() begins with every env at an episode's start
+
+    def _init_callback(self) -> None:
+        self.next_due = next_multiple(self.model.num_timesteps, self.every)
+
+    def _on_step(self) -> bool:
+        self.at_starts = bool(np.all(self.locals["dones"]))  # every env begins an episode
+        return True
+
+    def _on_rollout_start(self) -> None:
+        due = self.num_timesteps >= self.next_due
+        late = self.num_timesteps >= self.next_due + self.training_env.num_envs * (
+            self.steps_per_episode
+        )
+        if due and (self.at_starts or late):
+            self.save(self.model, self.at_starts)
+            self.next_due = next_multiple(self.num_timesteps, self.every)
+
+    def save(self, model: Any, at_starts: bool) -> None:
+        """Write a checkpoint of ``model`` now (also after ``learn()``: the last one)."""
+        self.write(self.out, model, self.rows, self.seconds(), at_starts)
+
+
+class ProgressBar(BaseCallback):
+    """A tqdm bar over the total steps (off when the output is not a terminal)."""
+
+    def __init__(self, total: int, initial: int, desc: str) -> None:
+        super().__init__()
+        from tqdm import tqdm
+
+        self.bar = tqdm(total=total, initial=initial, desc=desc, unit="step", disable=None)
+
+    def _on_step(self) -> bool:
+        self.bar.update(self.training_env.num_envs)
+        return True
+
+    def _on_training_end(self) -> None:
+        self.bar.close()
