@@ -108,7 +108,6 @@ def train(
 ) -> dict[str, Any]:
     """Train (or resume) one agent; return the training summary."""
     import torch
-    from stable_baselines3 import SAC
     from stable_baselines3.common.callbacks import CallbackList
 
     from nbv.agent.callbacks import Checkpoints, ProgressBar, Validation
@@ -116,36 +115,101 @@ def train(
 
     layout = RunLayout(run)
     files = layout.agent(name)
-    out = files.dir
-    clf = layout.classifier(cfg.env.classifier).best
-    if not clf.exists():
-        raise DataError(
-            f"agent {name!r} needs classifier {cfg.env.classifier!r}, which is not trained in {str(run)!r}: "
-            f"run `nbv classifier train --model {cfg.env.classifier} --run {run}` first"
-        )
-    init = None
-    if cfg.agent.init_from:
-        init = layout.agent(cfg.agent.init_from).best
-        if not init.exists():
-            raise DataError(
-                f"agent {name!r} starts from agent {cfg.agent.init_from!r}, which is not trained in {str(run)!r}"
-            )
-    finished = _finished(out, cfg)
+    init = _check_inputs(cfg, layout, name)
+    finished = _finished(files.dir, cfg)
     if finished is not None:  # nothing to load (no pickle of SB3's is read for a done agent)
         log(f"[{name}] already trained ({finished['steps']} steps)")
         return finished
-    state = read_checkpoint(out)  # checked before any env or file is made
-    out.mkdir(parents=True, exist_ok=True)  # after the checks: a refused call writes nothing
+    state = read_checkpoint(files.dir)  # checked before any env or file is made
+    files.dir.mkdir(parents=True, exist_ok=True)  # after the checks: a refused call writes nothing
     save_config(cfg, files.config)
     a = cfg.agent
     torch.set_num_threads(1)
     vec = make_vec_env(cfg, run, cfg.seed)
     val_env = NextBestViewEnv(cfg, run=run, threads=1)
-    n_classes = val_env.n_classes
     # one list per scene mode: every agent of the mode is validated from the same starts
-    starts = validation_starts(cfg, n_classes, layout.validation_starts(cfg.scene.mode))
+    starts = validation_starts(cfg, val_env.n_classes, layout.validation_starts(cfg.scene.mode))
     rows: list[dict[str, Any]] = state["validation"] if state else []
-    kwargs: dict[str, Any] = dict(
+    model = _load_or_create(cfg, files, vec, val_env.n_classes, state, init, log)
+    t_start, steps_at_start = time.perf_counter(), model.num_timesteps
+    seconds_before = float(state["seconds"]) if state else 0.0
+    validation = Validation(
+        lambda m: run_validation(m, val_env, starts, a.val_steps),
+        a.val_every_steps,
+        files,
+        rows,
+        log,
+    )
+    checkpoints = Checkpoints(
+        write_checkpoint,
+        files.dir,
+        a.checkpoint_every_steps,
+        cfg.env.steps_per_episode,
+        rows,
+        lambda: seconds_before + time.perf_counter() - t_start,
+    )
+    try:
+        if a.total_steps > model.num_timesteps:
+            bar = ProgressBar(a.total_steps, model.num_timesteps, f"agent {name}")
+            model.learn(
+                a.total_steps - model.num_timesteps,
+                callback=CallbackList([bar, validation, checkpoints]),
+                reset_num_timesteps=False,
+                tb_log_name="sac",
+                progress_bar=False,
+            )
+        if not rows or rows[-1]["step"] != model.num_timesteps:
+            validation.validate(model)
+        checkpoints.save(model, at_starts=False)  # the last one: nothing resumes from it
+    finally:
+        vec.close()
+        val_env.close()
+    wall = time.perf_counter() - t_start
+    summary = {
+        "agent": name,
+        "steps": int(model.num_timesteps),
+        "seconds": round(seconds_before + wall, 1),
+        "steps_per_second_this_call": round(
+            (model.num_timesteps - steps_at_start) / max(wall, 1e-9), 2
+        ),
+        "best_validation_mean_cdiff": validation.best,
+        "final_validation_mean_cdiff": rows[-1]["mean_cdiff"],
+        "observation": cfg.env.observation,
+        "mode": cfg.scene.mode,
+        "classifier": cfg.env.classifier,
+        "steps_per_episode": cfg.env.steps_per_episode,
+        "n_envs": a.n_envs,
+        "vec_env": vec_env_kind(cfg) if a.n_envs > 1 else "single",
+    }
+    atomic_write_json(files.training, summary)
+    return summary
+
+
+def _check_inputs(cfg: ExperimentConfig, layout: RunLayout, name: str) -> Path | None:
+    """The agent's classifier must be trained, and the agent it starts from (returned)."""
+    if not layout.classifier(cfg.env.classifier).best.exists():
+        raise DataError(
+            f"agent {name!r} needs classifier {cfg.env.classifier!r}, which is not trained in "
+            f"{str(layout.root)!r}: run `nbv classifier train --model {cfg.env.classifier} --run "
+            f"{layout.root}` first"
+        )
+    if not cfg.agent.init_from:
+        return None
+    init = layout.agent(cfg.agent.init_from).best
+    if not init.exists():
+        raise DataError(
+            f"agent {name!r} starts from agent {cfg.agent.init_from!r}, which is not trained in "
+            f"{str(layout.root)!r}"
+        )
+    return init
+
+
+def sac_kwargs(cfg: ExperimentConfig, n_classes: int, tensorboard: Path) -> dict[str, Any]:
+    """stable-baselines3 SAC's arguments from ``agent.*`` (the paper's settings by default)."""
+    import torch
+
+    a = cfg.agent
+    return dict(
         learning_rate=a.lr,
         buffer_size=a.buffer_size,
         learning_starts=learning_starts(cfg, n_classes),
@@ -158,92 +222,54 @@ def train(
         target_update_interval=a.target_update_interval,
         target_entropy=a.target_entropy if a.target_entropy == "auto" else float(a.target_entropy),
         policy_kwargs={"net_arch": list(a.net_arch), "activation_fn": torch.nn.ReLU},
-        tensorboard_log=str(files.tensorboard),
+        tensorboard_log=str(tensorboard),
         device=a.device,
         seed=cfg.seed,
         verbose=0,
     )
-    if state:
-        folder = out / state["folder"]
-        try:
-            model = SAC.load(
-                folder / "model.zip",
-                env=vec,
-                device=a.device,
-                tensorboard_log=str(files.tensorboard),
-                force_reset=False,  # keep the saved observation: the restored envs must match it
-            )
-        except Exception as exc:
-            raise DataError(
-                f"agent checkpoint {str(folder / 'model.zip')!r} cannot be loaded ({type(exc).__name__}); "
-                f"delete {str(out / 'checkpoint.json')!r} to restart this agent"
-            ) from None
-        load_replay_buffer(model.replay_buffer, folder / "replay_buffer.npz")
-        exact = restore_generators(model, vec, folder / "generators.json")
-        log(
-            f"[{name}] resuming at step {model.num_timesteps}"
-            + ("" if exact else " (its episodes in progress start again: not bit-identical)")
-        )
-    else:
-        model = SAC("MlpPolicy", vec, **kwargs)
+
+
+def _load_or_create(
+    cfg: ExperimentConfig,
+    files: AgentFiles,
+    vec: Any,
+    n_classes: int,
+    state: dict[str, Any] | None,
+    init: Path | None,
+    log: Callable[[str], Any],
+) -> Any:
+    """The model of the last checkpoint with its replay buffer and generators (``state``), or a
+    new SAC, started from ``init``'s weights if given."""
+    from stable_baselines3 import SAC
+
+    name = files.dir.name
+    if state is None:
+        model = SAC("MlpPolicy", vec, **sac_kwargs(cfg, n_classes, files.tensorboard))
         if init is not None:
             model.set_parameters(str(init), exact_match=True, device=model.device)
             log(f"[{name}] initialised from {init}")
-    t_start = time.perf_counter()
-    steps_at_start = model.num_timesteps
-    seconds_before = float(state["seconds"]) if state else 0.0
-    validation = Validation(
-        lambda m: run_validation(m, val_env, starts, a.val_steps),
-        a.val_every_steps,
-        files,
-        rows,
-        log,
-    )
-    checkpoints = Checkpoints(
-        write_checkpoint,
-        out,
-        a.checkpoint_every_steps,
-        cfg.env.steps_per_episode,
-        rows,
-        lambda: seconds_before + time.perf_counter() - t_start,
-    )
-    remaining = a.total_steps - model.num_timesteps
+        return model
+    folder = files.dir / state["folder"]
     try:
-        if remaining > 0:
-            bar = ProgressBar(a.total_steps, model.num_timesteps, f"agent {name}")
-            model.learn(
-                remaining,
-                callback=CallbackList([bar, validation, checkpoints]),
-                reset_num_timesteps=False,
-                tb_log_name="sac",
-                progress_bar=False,
-            )
-        if not rows or rows[-1]["step"] != model.num_timesteps:
-            validation.validate(model)
-        checkpoints.save(model, at_starts=False)  # the last one: nothing resumes from it
-    finally:
-        vec.close()
-        val_env.close()
-    best = validation.best
-    seconds = seconds_before + time.perf_counter() - t_start
-    summary = {
-        "agent": name,
-        "steps": int(model.num_timesteps),
-        "seconds": round(seconds, 1),
-        "steps_per_second_this_call": round(
-            (model.num_timesteps - steps_at_start) / max(time.perf_counter() - t_start, 1e-9), 2
-        ),
-        "best_validation_mean_cdiff": best,
-        "final_validation_mean_cdiff": rows[-1]["mean_cdiff"],
-        "observation": cfg.env.observation,
-        "mode": cfg.scene.mode,
-        "classifier": cfg.env.classifier,
-        "steps_per_episode": cfg.env.steps_per_episode,
-        "n_envs": a.n_envs,
-        "vec_env": vec_env_kind(cfg) if a.n_envs > 1 else "single",
-    }
-    atomic_write_json(files.training, summary)
-    return summary
+        model = SAC.load(
+            folder / "model.zip",
+            env=vec,
+            device=cfg.agent.device,
+            tensorboard_log=str(files.tensorboard),
+            force_reset=False,  # keep the saved observation: the restored envs must match it
+        )
+    except Exception as exc:
+        raise DataError(
+            f"agent checkpoint {str(folder / 'model.zip')!r} cannot be loaded ({type(exc).__name__}); "
+            f"delete {str(files.dir / CHECKPOINT)!r} to restart this agent"
+        ) from None
+    load_replay_buffer(model.replay_buffer, folder / "replay_buffer.npz")
+    exact = restore_generators(model, vec, folder / "generators.json")
+    log(
+        f"[{name}] resuming at step {model.num_timesteps}"
+        + ("" if exact else " (its episodes in progress start again: not bit-identical)")
+    )
+    return model
 
 
 def _finished(out: Path, cfg: ExperimentConfig) -> dict[str, Any] | None:
