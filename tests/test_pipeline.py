@@ -515,3 +515,10 @@ def test_a_failing_task_stops_the_others_at_once(tmp_path: Path):
             os.waitpid(pid, os.WNOHANG)
     assert not Path(f"/proc/{pid}").exists(), "the other worker outlived the failed study"
     assert not (tmp_path / "slow.end").exists() and not (tmp_path / "never.start").exists()
+
+
+def test_reproduce_checks_a_given_config_against_the_runs(tiny_run: Path, capsys):
+    # a run keeps its config; naming another one is refused before any work, naming the key
+    assert main(["reproduce", "--config", "quick", "--run", str(tiny_run), "--jobs", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "run has" in err and "Traceback" not in err
