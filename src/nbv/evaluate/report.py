@@ -77,9 +77,11 @@ def seed_table(runs: list[Path]) -> list[str]:
 
 def build_markdown(run: Path, seeds: list[Path] | None = None) -> str:
     layout = RunLayout(run)
-    cfg_text = layout.config.read_text() if layout.config.exists() else ""
-    preset = re.search(r"^name: (.*)$", cfg_text, re.M)
-    name = html.escape(preset.group(1) if preset else run.name)
+    import yaml
+
+    stored = yaml.safe_load(layout.config.read_text()) if layout.config.exists() else None
+    preset = stored.get("name") if isinstance(stored, dict) else None
+    name = html.escape(str(preset) if preset else run.name)
     # text that comes from file or folder names is escaped: the HTML page must not run it
     out = [f"# nbv report: {name} ({html.escape(str(run))})", ""]
     out += [
