@@ -9,7 +9,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
@@ -19,6 +19,9 @@ from nbv.errors import ConfigError, DataError
 from nbv.io import atomic_write_csv, atomic_write_json, atomic_write_text
 from nbv.paper import MODEL_LABELS
 from nbv.run import RunLayout
+
+if TYPE_CHECKING:
+    from nbv.agent.sac import TrainingSummary
 
 MODEL_TRAIN_SET = {"objects": "objects", "robot": "robot", "robot_pre": "robot"}
 
@@ -223,7 +226,7 @@ def train_agent(
     agent: str,
     observation: str | None = None,
     n_envs: int | None = None,
-) -> dict[str, Any]:
+) -> TrainingSummary:
     """Train one agent; ``n_envs`` (parallel environments) is an execution choice, not part of
     the run's config."""
     from nbv.agent.sac import train

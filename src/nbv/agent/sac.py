@@ -13,8 +13,10 @@ Layout of one agent: ``agents/<name>/``
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -103,9 +105,43 @@ def run_validation(
     return float(means.mean()), means
 
 
+@dataclass(frozen=True)
+class TrainingSummary:
+    """What ``train`` returns and writes to ``training.json``."""
+
+    agent: str
+    steps: int
+    seconds: float
+    steps_per_second_this_call: float
+    best_validation_mean_cdiff: float
+    final_validation_mean_cdiff: float
+    observation: str
+    mode: str
+    classifier: str
+    steps_per_episode: int
+    n_envs: int
+    vec_env: str
+
+    def to_json(self, path: Path) -> None:
+        atomic_write_json(path, dataclasses.asdict(self))
+
+    @classmethod
+    def load(cls, path: Path) -> TrainingSummary:
+        """Read ``training.json``; a damaged or foreign file is a one-line error."""
+        data = read_json(path, "agent training summary")
+        names = [f.name for f in dataclasses.fields(cls)]
+        if (
+            not isinstance(data, dict)
+            or set(data) != set(names)
+            or not isinstance(data["steps"], int)
+        ):
+            raise DataError(f"agent training summary {str(path)!r} is damaged; delete it and rerun")
+        return cls(**data)
+
+
 def train(
     cfg: ExperimentConfig, run: Path, name: str, log: Callable[[str], Any] = print
-) -> dict[str, Any]:
+) -> TrainingSummary:
     """Train (or resume) one agent; return the training summary."""
     import torch
     from stable_baselines3.common.callbacks import CallbackList
@@ -118,7 +154,7 @@ def train(
     init = _check_inputs(cfg, layout, name)
     finished = _finished(files.dir, cfg)
     if finished is not None:  # nothing to load (no pickle of SB3's is read for a done agent)
-        log(f"[{name}] already trained ({finished['steps']} steps)")
+        log(f"[{name}] already trained ({finished.steps} steps)")
         return finished
     state = read_checkpoint(files.dir)  # checked before any env or file is made
     files.dir.mkdir(parents=True, exist_ok=True)  # after the checks: a refused call writes nothing
@@ -165,23 +201,23 @@ def train(
         vec.close()
         val_env.close()
     wall = time.perf_counter() - t_start
-    summary = {
-        "agent": name,
-        "steps": int(model.num_timesteps),
-        "seconds": round(seconds_before + wall, 1),
-        "steps_per_second_this_call": round(
+    summary = TrainingSummary(
+        agent=name,
+        steps=int(model.num_timesteps),
+        seconds=round(seconds_before + wall, 1),
+        steps_per_second_this_call=round(
             (model.num_timesteps - steps_at_start) / max(wall, 1e-9), 2
         ),
-        "best_validation_mean_cdiff": validation.best,
-        "final_validation_mean_cdiff": rows[-1]["mean_cdiff"],
-        "observation": cfg.env.observation,
-        "mode": cfg.scene.mode,
-        "classifier": cfg.env.classifier,
-        "steps_per_episode": cfg.env.steps_per_episode,
-        "n_envs": a.n_envs,
-        "vec_env": vec_env_kind(cfg) if a.n_envs > 1 else "single",
-    }
-    atomic_write_json(files.training, summary)
+        best_validation_mean_cdiff=validation.best,
+        final_validation_mean_cdiff=rows[-1]["mean_cdiff"],
+        observation=cfg.env.observation,
+        mode=cfg.scene.mode,
+        classifier=cfg.env.classifier,
+        steps_per_episode=cfg.env.steps_per_episode,
+        n_envs=a.n_envs,
+        vec_env=vec_env_kind(cfg) if a.n_envs > 1 else "single",
+    )
+    summary.to_json(files.training)
     return summary
 
 
@@ -272,16 +308,13 @@ def _load_or_create(
     return model
 
 
-def _finished(out: Path, cfg: ExperimentConfig) -> dict[str, Any] | None:
+def _finished(out: Path, cfg: ExperimentConfig) -> TrainingSummary | None:
     """The training summary of an agent that has reached ``agent.total_steps`` (else None)."""
     files = AgentFiles(out)
-    path = files.training
-    if not path.exists() or not files.best.exists():
+    if not files.training.exists() or not files.best.exists():
         return None
-    summary = read_json(path, "agent training summary")
-    if not isinstance(summary, dict) or not isinstance(summary.get("steps"), int):
-        raise DataError(f"agent training summary {str(path)!r} is damaged; delete it and rerun")
-    return summary if summary["steps"] >= cfg.agent.total_steps else None
+    summary = TrainingSummary.load(files.training)
+    return summary if summary.steps >= cfg.agent.total_steps else None
 
 
 CHECKPOINT = "checkpoint.json"
