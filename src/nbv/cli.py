@@ -227,14 +227,14 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
         f"{'policy':<12} {'deployable':>10} {'new views':>9} {'best C_diff':>11} {'acc start':>9} "
         f"{'acc fused':>9} {'acc conf.':>9} {'acc best(oracle)':>16}"
     )
-    for p, h in s["policies"].items():
+    for p, h in s.policies.items():
         print(
             f"{p:<12} {'yes' if h['deployable'] else 'no':>10} {h['new_views_per_episode']:>9.1f} "
             f"{h['c_diff']['best']:>+11.3f} {100 * h['accuracy_start_view']:>8.1f}% "
             f"{100 * h['accuracy_fused']:>8.1f}% {100 * h['accuracy_most_confident']:>8.1f}% "
             f"{100 * h['accuracy_best_pose_oracle']:>15.1f}%"
         )
-    print(f"per-step tables, metrics and figures in {RunLayout(run).evaluation(s['agent']).dir}")
+    print(f"per-step tables, metrics and figures in {RunLayout(run).evaluation(s.agent).dir}")
 
 
 def cmd_report(args: argparse.Namespace) -> None:

@@ -5,6 +5,7 @@ The CLI calls exactly one of these per command; ``reproduce`` calls them in orde
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -240,7 +241,37 @@ def train_agent(
     return summary
 
 
-def evaluate_agent(cfg: ExperimentConfig, run: Path, agent: str) -> dict[str, Any]:
+@dataclass(frozen=True)
+class EvalSummary:
+    """What ``evaluate_agent`` returns and writes to ``eval/<agent>/summary.json``: the setting,
+    each policy's headline numbers and the agent's paired differences to each baseline."""
+
+    agent: str
+    preset: str
+    mode: str
+    classifier: str
+    observation: str
+    episodes_per_object: int
+    steps: int
+    greedy_candidates: int
+    policies: dict[str, dict[str, Any]]
+    agent_minus_policy_fused: dict[str, dict[str, Any]]
+
+    def to_json(self, path: Path) -> None:
+        atomic_write_json(path, dataclasses.asdict(self))
+
+    @classmethod
+    def load(cls, path: Path) -> EvalSummary:
+        """Read ``summary.json``; a damaged or foreign file is a one-line error."""
+        from nbv.io import read_json
+
+        data = read_json(path, "evaluation summary")
+        if not isinstance(data, dict) or set(data) != {f.name for f in dataclasses.fields(cls)}:
+            raise DataError(f"evaluation summary {str(path)!r} is damaged; rerun `nbv evaluate`")
+        return cls(**data)
+
+
+def evaluate_agent(cfg: ExperimentConfig, run: Path, agent: str) -> EvalSummary:
     """The agent and every baseline on the same saved start poses (one list per scene mode, so
     every agent of a mode and its baselines see the same starts): ``eval/<agent>/<policy>/``
     (steps.csv, metrics.json), figures and ``eval/<agent>/summary.json``.
@@ -356,19 +387,19 @@ def evaluate_agent(cfg: ExperimentConfig, run: Path, agent: str) -> dict[str, An
             for p, m in results.items()
             if p != "agent" and m["episode_object"] == results["agent"]["episode_object"]
         }
-    summary = {
-        "agent": name,
-        "preset": cfg.name,
-        "mode": acfg.scene.mode,
-        "classifier": acfg.env.classifier,
-        "observation": acfg.env.observation,
-        "episodes_per_object": e.episodes_per_object,
-        "steps": e.steps,
-        "greedy_candidates": e.greedy_candidates,
-        "policies": {p: _headline(m) for p, m in results.items()},
-        "agent_minus_policy_fused": paired,
-    }
-    atomic_write_json(files.summary, summary)
+    summary = EvalSummary(
+        agent=name,
+        preset=cfg.name,
+        mode=acfg.scene.mode,
+        classifier=acfg.env.classifier,
+        observation=acfg.env.observation,
+        episodes_per_object=e.episodes_per_object,
+        steps=e.steps,
+        greedy_candidates=e.greedy_candidates,
+        policies={p: _headline(m) for p, m in results.items()},
+        agent_minus_policy_fused=paired,
+    )
+    summary.to_json(files.summary)
     record_time(run, f"eval_{name}", time.perf_counter() - t0)
     return summary
 
