@@ -29,8 +29,20 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"nbv: error: {message} (see: {self.prog} --help)\n")
 
 
-def _config_args(p: argparse.ArgumentParser, default: str | None = "quick") -> None:
-    p.add_argument("--config", default=None, help=f"preset name or YAML file (default: {default})")
+def _config_args(
+    p: argparse.ArgumentParser,
+    default: str | None = "quick",
+    config_help: str | None = None,
+    aliases: tuple[str, ...] = (),
+) -> None:
+    """``--config`` (preset or YAML; ``aliases`` are other names of the same flag) and ``--set``."""
+    p.add_argument(
+        "--config",
+        *aliases,
+        dest="config",
+        default=None,
+        help=config_help or f"preset name or YAML file (default: {default})",
+    )
     p.add_argument(
         "--set",
         dest="overrides",
@@ -422,23 +434,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="the whole study, resumable: image sets, classifiers, agents, evaluation, report",
     )
     p.set_defaults(handler=cmd_reproduce)
-    p.add_argument(
-        "--config",
-        "--preset",
-        dest="config",
-        default=None,
-        help="tiny | quick | standard | paper | a YAML file (default: quick, or the run's own "
-        "config when --run has one); --preset is the same flag",
+    _config_args(
+        p,
+        config_help="tiny | quick | standard | paper | a YAML file (default: quick, or the run's "
+        "own config when --run has one); --preset is the same flag",
+        aliases=("--preset",),
     )
     p.add_argument("--run", default=None, help="run folder (default: runs/<config>)")
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override one config value (repeatable)",
-    )
     p.add_argument(
         "--jobs",
         type=_positive_int,
