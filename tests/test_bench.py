@@ -45,10 +45,11 @@ def test_bench_quick_mode_produces_every_figure(tmp_path: Path):
 
 def test_targets_pass_and_fail_as_the_ratios_say():
     cfg = load_config("quick")
+    px = cfg.scene.camera.size_px  # the render the env does is the one at the preset's size
     r = {
         "ik_ms_warm": 1.0,
-        "render_ms_robot_64px": 2.0,
-        "visible_fraction_ms_robot_64px": 2.0,
+        f"render_ms_robot_{px}px": 2.0,
+        f"visible_fraction_ms_robot_{px}px": 2.0,
         "classifier_ms_b1_fp32": 2.0,
         "env_step_ms_robot_reachable": 6.0,
         "env_steps_per_s_robot_1env": 150.0,
@@ -69,9 +70,10 @@ def test_targets_pass_and_fail_as_the_ratios_say():
 
 
 def test_agreement_target_is_about_the_inference_mode_in_use():
+    px = load_config("quick").scene.camera.size_px
     r = {
         "ik_ms_warm": 1.0,
-        "render_ms_robot_64px": 1.0,
+        f"render_ms_robot_{px}px": 1.0,
         "classifier_ms_b1_fp32": 1.0,
         "classifier_ms_b1_bf16": 1.0,
         "env_step_ms_robot_reachable": 3.0,
@@ -99,12 +101,21 @@ def test_bench_cli_arguments_reach_the_harness(monkeypatch, tmp_path: Path):
 
     seen = {}
 
-    def fake_run_bench(config, quick, run, log, endurance_steps):
-        seen.update(config=config, quick=quick, run=run, endurance=endurance_steps)
+    def fake_run_bench(config, quick, run, log, endurance_steps, overrides):
+        seen.update(
+            config=config, quick=quick, run=run, endurance=endurance_steps, overrides=overrides
+        )
         return {"targets": {}}
 
     monkeypatch.setattr(harness, "run_bench", fake_run_bench)
     out = tmp_path / "b.json"
-    assert main(["bench", "--quick", "--endurance", "50", "--json", str(out)]) == 0
-    assert seen == {"config": "quick", "quick": True, "run": None, "endurance": 50}
+    argv = ["bench", "--quick", "--endurance", "50", "--json", str(out)]
+    assert main([*argv, "--set", "scene.camera.size_px=64"]) == 0
+    assert seen == {
+        "config": "quick",
+        "quick": True,
+        "run": None,
+        "endurance": 50,
+        "overrides": ["scene.camera.size_px=64"],
+    }
     assert json.loads(out.read_text()) == {"targets": {}}

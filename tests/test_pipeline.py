@@ -76,7 +76,7 @@ def test_agent_evaluation_and_report(tiny_run: Path, capsys):
     assert [int(r["step"]) for r in rows] == [30, 60]
     ckpt = tiny_run / "agents" / "agent4" / "checkpoints" / "step_000000060"
     assert (ckpt / "replay_buffer.npz").exists() and (ckpt / "model.zip").exists()
-    assert (tiny_run / "agents" / "validation.png").exists()
+    assert not (tiny_run / "agents" / "validation.png").exists()  # the report draws it
     # validation starts: one list per scene mode, shared by every agent of that mode
     assert (tiny_run / "agents" / "val_starts_objects.npz").exists()
     assert not list((tiny_run / "agents" / "agent4").glob("*starts*"))
@@ -168,7 +168,9 @@ def test_agent_evaluation_and_report(tiny_run: Path, capsys):
     assert not summary["policies"]["greedy"]["deployable"]
 
     assert main(["report", "--run", run]) == 0
+    assert (tiny_run / "agents" / "validation.png").exists()
     md = (tiny_run / "report.md").read_text()
+    assert "![validation curves](agents/validation.png)" in md
     for needle in ("Headline", "agent4-deployable (learned)", "Wall time", "deployable"):
         assert needle in md
     assert "uses label in its choice, simulator look-ahead" in md  # the oracle's row
