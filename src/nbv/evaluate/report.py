@@ -76,9 +76,9 @@ def seed_table(runs: list[Path]) -> list[str]:
 
 
 def build_markdown(run: Path, seeds: list[Path] | None = None) -> str:
-    layout = RunLayout(run)
     import yaml
 
+    layout = RunLayout(run)
     stored = yaml.safe_load(layout.config.read_text()) if layout.config.exists() else None
     preset = stored.get("name") if isinstance(stored, dict) else None
     name = html.escape(str(preset) if preset else run.name)
