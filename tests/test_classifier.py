@@ -409,3 +409,12 @@ def test_corrupt_checkpoint_is_a_data_error(squares: dict[str, np.ndarray], tmp_
         Predictor.from_checkpoint(junk)
     with pytest.raises(DataError, match="does not exist"):
         Predictor.from_checkpoint(tmp_path / "missing.pt")
+
+
+def test_equal_checkpoints_are_equal_files(tmp_path: Path):
+    from nbv.classifier.checkpoint import save
+
+    payload = {"format": "x", "model": {"w": torch.arange(4.0)}}
+    save(tmp_path / "a" / "best.pt", payload)
+    save(tmp_path / "b" / "best.pt", payload)  # another folder, another temporary name
+    assert (tmp_path / "a" / "best.pt").read_bytes() == (tmp_path / "b" / "best.pt").read_bytes()

@@ -18,7 +18,7 @@ import torch
 from nbv.classifier.basicnet import BasicNet
 from nbv.config import ClassifierConfig
 from nbv.errors import DataError, first_line
-from nbv.io import atomic_save_with
+from nbv.io import atomic_open
 
 #: Marks a file as one of ours, so a foreign ``.pt`` gives a clear error instead of a KeyError.
 CHECKPOINT_FORMAT = "nbv.classifier/1"
@@ -108,7 +108,11 @@ def model_payload(
 
 
 def save(path: Path, payload: dict[str, Any]) -> None:
-    atomic_save_with(path, lambda tmp: torch.save(payload, tmp))
+    """Atomically. Through a file object: torch.save names the zip archive inside after a path it
+    is given, which here would be the random temporary name, so equal payloads made different
+    files (and their hashes, stored in metrics.json, differed between identical runs)."""
+    with atomic_open(path) as fh:
+        torch.save(payload, fh)
 
 
 def check_resumable(
