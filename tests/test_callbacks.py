@@ -76,7 +76,8 @@ def test_a_resumed_validation_remembers_its_best(tmp_path: Path):
     assert not AgentFiles(tmp_path).best.exists()  # 0.2 is below the 0.5 it had
 
 
-def test_checkpoints_wait_for_an_episode_boundary(tmp_path: Path):
+def _checkpoints_taken(tmp_path: Path, steps: int, dones: Any) -> list[tuple[int, bool]]:
+    """(step, at episode starts) of each checkpoint taken, every 10 steps, 4-step episodes."""
     written: list[tuple[int, bool]] = []
     ckpt = Checkpoints(
         lambda out, m, rows, s, at: written.append((m.num_timesteps, at)),
@@ -86,23 +87,18 @@ def test_checkpoints_wait_for_an_episode_boundary(tmp_path: Path):
         rows=[],
         seconds=lambda: 0.0,
     )
+    _drive(ckpt, _Model(), steps, dones)
+    return written
+
+
+def test_checkpoints_wait_for_an_episode_boundary(tmp_path: Path):
     # episodes end at steps 12, 24, ...: due at 10, taken at the rollout start after step 12
-    _drive(ckpt, _Model(), 30, lambda s: s % 12 == 0)
-    assert written == [(12, True), (24, True)]
+    assert _checkpoints_taken(tmp_path, 30, lambda s: s % 12 == 0) == [(12, True), (24, True)]
 
 
 def test_checkpoints_are_taken_anyway_one_episode_late(tmp_path: Path):
-    written: list[tuple[int, bool]] = []
-    ckpt = Checkpoints(
-        lambda out, m, rows, s, at: written.append((m.num_timesteps, at)),
-        tmp_path,
-        every=10,
-        steps_per_episode=4,
-        rows=[],
-        seconds=lambda: 0.0,
-    )
-    _drive(ckpt, _Model(), 20, lambda s: False)  # no episode ever ends
-    assert written == [(14, False)]  # due at 10, taken at 10 + 4 steps, marked not exact
+    # no episode ever ends: due at 10, taken at 10 + 4 steps, marked not exact
+    assert _checkpoints_taken(tmp_path, 20, lambda s: False) == [(14, False)]
 
 
 def test_next_multiple():

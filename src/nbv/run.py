@@ -93,6 +93,23 @@ def open_run(
 
 
 @dataclass(frozen=True)
+class ImageFiles:
+    """``images/``: the image sets in chunks, each chunk's metadata, and the manifest."""
+
+    dir: Path
+
+    @property
+    def manifest(self) -> Path:
+        return self.dir / "manifest.json"
+
+    def images(self, set_name: str, chunk: int) -> Path:
+        return self.dir / set_name / f"chunk_{chunk:05d}.npy"
+
+    def meta(self, chunk: int) -> Path:
+        return self.dir / "meta" / f"chunk_{chunk:05d}.npz"
+
+
+@dataclass(frozen=True)
 class ClassifierFiles:
     """``classifiers/<model>/``: checkpoints, TensorBoard, and its test-set figures."""
 
@@ -181,12 +198,16 @@ class RunLayout:
 
     @property
     def images(self) -> Path:
-        """The image sets (their own layout: ``nbv.data.generate.Layout``)."""
+        """The image sets' folder (its files: :attr:`image_files`)."""
         return self.root / "images"
 
     @property
+    def image_files(self) -> ImageFiles:
+        return ImageFiles(self.images)
+
+    @property
     def manifest(self) -> Path:
-        return self.images / "manifest.json"
+        return self.image_files.manifest
 
     @property
     def classifiers(self) -> Path:

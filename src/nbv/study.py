@@ -36,8 +36,9 @@ def record_time(run: Path, stage: str, seconds: float, path: Path | None = None)
     Stages that run at once (``nbv reproduce --jobs``) update it under a lock."""
     from nbv.io import exclusive, read_json
 
-    path = path or RunLayout(run).timings
-    with exclusive(RunLayout(run).timings_lock):
+    layout = RunLayout(run)
+    path = path or layout.timings
+    with exclusive(layout.timings_lock):
         data: dict[str, Any] = read_json(path, "stage timings") if path.exists() else {}
         data[stage] = round(float(data.get(stage, 0.0)) + seconds, 2)
         atomic_write_json(path, data)
@@ -259,16 +260,6 @@ class EvalSummary:
 
     def to_json(self, path: Path) -> None:
         atomic_write_json(path, dataclasses.asdict(self))
-
-    @classmethod
-    def load(cls, path: Path) -> EvalSummary:
-        """Read ``summary.json``; a damaged or foreign file is a one-line error."""
-        from nbv.io import read_json
-
-        data = read_json(path, "evaluation summary")
-        if not isinstance(data, dict) or set(data) != {f.name for f in dataclasses.fields(cls)}:
-            raise DataError(f"evaluation summary {str(path)!r} is damaged; rerun `nbv evaluate`")
-        return cls(**data)
 
 
 def evaluate_agent(cfg: ExperimentConfig, run: Path, agent: str) -> EvalSummary:
@@ -516,9 +507,11 @@ def default_jobs(cfg: ExperimentConfig) -> int:
     evaluation use one core each)."""
     import os
 
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    threads = cfg.classifier.threads or (cores or 1)
-    return max(1, (cores or 1) // threads)
+    if hasattr(os, "sched_getaffinity"):
+        cores = len(os.sched_getaffinity(0))
+    else:
+        cores = os.cpu_count() or 1
+    return max(1, cores // (cfg.classifier.threads or cores))
 
 
 def run_tasks(

@@ -34,27 +34,10 @@ from nbv.io import (
     load_npy,
     read_json,
 )
-from nbv.run import RunLayout
+from nbv.run import ImageFiles, RunLayout
 from nbv.seeding import make_rng
 
 SPLITS = ("train", "val", "test")
-
-
-@dataclass(frozen=True)
-class Layout:
-    """Where the image sets of a run live."""
-
-    root: Path
-
-    @property
-    def manifest(self) -> Path:
-        return self.root / "manifest.json"
-
-    def images(self, set_name: str, chunk: int) -> Path:
-        return self.root / set_name / f"chunk_{chunk:05d}.npy"
-
-    def meta(self, chunk: int) -> Path:
-        return self.root / "meta" / f"chunk_{chunk:05d}.npz"
 
 
 def poses_per_chunk(cfg: ExperimentConfig, n_classes: int) -> int:
@@ -102,7 +85,7 @@ def generate_chunk(cfg: ExperimentConfig, root: str, chunk: int) -> dict[str, in
     """Generate and write one chunk; return its resampling counts (``cfg`` is a frozen
     dataclass: it goes to the workers as it is)."""
     scene = _scene_for(cfg)
-    layout = Layout(Path(root))
+    layout = ImageFiles(Path(root))
     n_cls = scene.n_classes
     per = poses_per_chunk(cfg, n_cls)
     first = chunk * per
@@ -177,7 +160,9 @@ def generate_chunk(cfg: ExperimentConfig, root: str, chunk: int) -> dict[str, in
 
 
 # ----------------------------------------------------------------------------- driver
-def chunk_problem(layout: Layout, chunk: int, sets: tuple[str, ...] | None = None) -> str | None:
+def chunk_problem(
+    layout: ImageFiles, chunk: int, sets: tuple[str, ...] | None = None
+) -> str | None:
     """What is wrong with a chunk (None: finished and intact): its meta file is missing or
     unreadable, or an image file (of ``sets``; default all) is missing or does not match the
     checksum in the meta."""
@@ -203,7 +188,7 @@ def chunk_problem(layout: Layout, chunk: int, sets: tuple[str, ...] | None = Non
     return None
 
 
-def chunk_done(layout: Layout, chunk: int) -> bool:
+def chunk_done(layout: ImageFiles, chunk: int) -> bool:
     return chunk_problem(layout, chunk) is None
 
 
@@ -218,9 +203,9 @@ def generate_image_sets(
 
     o = cfg.scene.objects
     names = ObjectSet.from_config(o).names
-    layout = Layout(RunLayout(run).images)
+    layout = RunLayout(run).image_files
     total = n_chunks(cfg, len(names))
-    for stale in layout.root.glob("*/.*.tmp"):  # left by a killed run: never a finished chunk
+    for stale in layout.dir.glob("*/.*.tmp"):  # left by a killed run: never a finished chunk
         stale.unlink(missing_ok=True)
     todo = [c for c in range(total) if not chunk_done(layout, c)]
     started = time.perf_counter()
@@ -231,7 +216,7 @@ def generate_image_sets(
     if todo:
         if n_workers <= 1:
             for c in todo:
-                generate_chunk(cfg, str(layout.root), c)
+                generate_chunk(cfg, str(layout.dir), c)
                 done += 1
                 if progress:
                     progress(done, total)
@@ -240,7 +225,7 @@ def generate_image_sets(
             # SIGTERM) terminates the workers at once; a chunk cut short leaves only a
             # temporary file, removed above on the next run
             ctx = multiprocessing.get_context("spawn")
-            work = functools.partial(generate_chunk, cfg, str(layout.root))
+            work = functools.partial(generate_chunk, cfg, str(layout.dir))
             with ctx.Pool(n_workers) as pool:
                 for _ in pool.imap_unordered(work, todo):
                     done += 1
@@ -339,7 +324,7 @@ class ImageSet:
 
 
 def load_image_set(run: Path, set_name: str, cfg: ExperimentConfig) -> ImageSet:
-    layout = Layout(RunLayout(run).images)
+    layout = RunLayout(run).image_files
     if not layout.manifest.exists():
         raise DataError(
             f"no image sets in {str(run)!r}: run `nbv dataset generate --run {run}` first"
