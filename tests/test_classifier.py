@@ -264,8 +264,8 @@ def test_folded_predictor_equals_the_plain_model() -> None:
             folded(preprocess(images)).numpy(), model(preprocess(images)).numpy(), atol=1e-4
         )
     assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in folded.modules())
-    fast = Predictor(model, device="cpu", fast="fp32", batch_size=4)  # two chunks
-    ref = Predictor(model, device="cpu", fast="reference")
+    fast = Predictor(model, device="cpu", inference="fp32", batch_size=4)  # two chunks
+    ref = Predictor(model, device="cpu", inference="reference")
     got = fast.predict_proba(images)
     assert got.dtype == np.float32 and got.shape == (6, 3)
     np.testing.assert_allclose(got, expected, atol=1e-5)
@@ -281,8 +281,8 @@ def test_folded_predictor_equals_the_plain_model() -> None:
 def test_bf16_path_runs_and_agreement_is_a_fraction() -> None:
     model = random_bn_model(1)
     images = np.random.default_rng(1).integers(0, 256, (8, 32, 32, 3), dtype=np.uint8)
-    bf16 = Predictor(model, device="cpu", fast="bf16")
-    ref = Predictor(model, device="cpu", fast="reference")
+    bf16 = Predictor(model, device="cpu", inference="bf16")
+    ref = Predictor(model, device="cpu", inference="reference")
     probs = bf16.predict_proba(images)
     assert probs.shape == (8, 3) and probs.dtype == np.float32
     np.testing.assert_allclose(probs.sum(axis=1), 1.0, atol=1e-5)
@@ -296,9 +296,9 @@ def test_bf16_path_runs_and_agreement_is_a_fraction() -> None:
             return (ref.predict_labels(x) + 1) % 3
 
     assert agreement(Shifted(), ref, images, batch_size=5) == 0.0  # type: ignore[arg-type]
-    assert Predictor(model, device="cpu", fast="auto").mode in ("fp32", "bf16")
-    with pytest.raises(ValueError, match="fast"):
-        Predictor(model, fast="int8")
+    assert Predictor(model, device="cpu", inference="auto").inference in ("fp32", "bf16")
+    with pytest.raises(ValueError, match="inference"):
+        Predictor(model, inference="int8")
 
 
 # ----------------------------------------------------------------------------- training
@@ -317,7 +317,7 @@ def test_training_learns_separable_squares(squares: dict[str, np.ndarray], tmp_p
     history = (tmp_path / "history.csv").read_text().splitlines()
     assert history[0].startswith("epoch,lr,train_loss") and len(history) == 5
     assert any((tmp_path / "tensorboard").iterdir())
-    predictor = Predictor.from_checkpoint(result.checkpoint, device="cpu", fast="fp32")
+    predictor = Predictor.from_checkpoint(result.checkpoint, device="cpu", inference="fp32")
     assert predictor.class_names == ["red", "green", "blue"]
     acc = accuracy(squares["yva"], predictor.predict_labels(squares["xva"]))
     assert acc == pytest.approx(result.best_val_accuracy)

@@ -126,7 +126,7 @@ def test_look_ahead_baselines_execute_what_they_scored(robot_env, name):
             continue
         checked += 1
         probs = np.array([row[f"p{k}"] for k in range(env.n_classes)])
-        value = row["max_prob"] if name == "greedy" else row["c_diff"]
+        value = row["max_prob"] if name == "greedy" else row["cdiff"]
         assert value == pytest.approx(score, abs=1e-6)
         assert row["reachable"] and row["in_view"] and row["new_view"]
         assert probs.max() == pytest.approx(row["max_prob"])
@@ -165,7 +165,7 @@ def test_refused_steps_are_no_new_views_and_policies_differ(robot_env):
     assert metrics["start_only"]["renders_per_episode"] == 5.0
     assert metrics["random"]["refused_actions"] > 0.2  # much of the box is out of reach
     assert metrics["random"]["new_views_per_episode"] < 5.0
-    cdiffs = {n: m["c_diff"]["mean"]["best"] for n, m in metrics.items()}
+    cdiffs = {n: m["cdiff"]["mean"]["best"] for n, m in metrics.items()}
     assert len(set(cdiffs.values())) == 3  # the policies see different views
 
 

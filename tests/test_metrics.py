@@ -60,7 +60,7 @@ def _rows(steps: list, obj: int, episode: int) -> list[dict]:
                 "true_class": obj,
                 "predicted_class": int(np.argmax(p)),
                 "conf_true": float(p[obj]),
-                "c_diff": float(confidence_difference(p, obj)),
+                "cdiff": float(confidence_difference(p, obj)),
                 "max_prob": float(p.max()),
                 "reachable": reachable,
                 "in_view": in_view,
@@ -102,7 +102,7 @@ def test_best_pose_is_chosen_among_the_actions_not_the_start(episodes):
 
 
 def test_paper_table_by_hand(episodes):
-    cd = paper_table(episodes, "c_diff")
+    cd = paper_table(episodes, "cdiff")
     # object 0 = mean of A and C; object 1 = B; then the mean over the two objects
     assert cd["per_object"][0]["steps_to_best"] == pytest.approx(2.5)  # (3 + 2) / 2
     assert cd["per_object"][1]["best_change"] == pytest.approx(-0.1)  # .2 - .3: can be < 0
@@ -178,7 +178,7 @@ def test_early_terminated_episode_is_padded_without_new_views():
     assert ep.new_view[0].tolist() == [True, True, False, False]
     assert ep.reachable[0].tolist() == [True, True, True, True]
     assert ep.present[0].tolist() == [True, True, False, False]
-    assert ep.c_diff[0].tolist() == pytest.approx([0.1, -0.15, -0.15, -0.15])
+    assert ep.cdiff[0].tolist() == pytest.approx([0.1, -0.15, -0.15, -0.15])
     # the rates are over the actions taken: C 1 action, B 3 (one of them cut off)
     m = evaluate_episodes(ep, 3)
     assert m["out_of_view_actions"] == pytest.approx(1 / 4)

@@ -97,7 +97,7 @@ def test_agent_evaluation_and_report(tiny_run: Path, capsys):
             "true_class",
             "predicted_class",
             "conf_true",
-            "c_diff",
+            "cdiff",
             "max_prob",
             "x",
             "qw",
@@ -163,7 +163,7 @@ def test_agent_evaluation_and_report(tiny_run: Path, capsys):
     assert deployable_starts == starts["agent"]
     summary = json.loads((tiny_run / "eval" / "agent4-deployable" / "summary.json").read_text())
     # the tiny classifier's outputs depend on the view: the policies see different things
-    assert len({round(h["c_diff"]["best"], 6) for h in summary["policies"].values()}) >= 5
+    assert len({round(h["cdiff"]["best"], 6) for h in summary["policies"].values()}) >= 5
     assert summary["policies"]["agent"]["deployable"]
     assert not summary["policies"]["greedy"]["deployable"]
 
@@ -218,6 +218,30 @@ def test_report_puts_the_papers_row_beside_agent5_only(tiny_run: Path, tmp_path:
     agent5, deployable = rest.split("### agent5-deployable (")
     assert "paper, agent 5" not in agent4 and "paper, agent 5" not in deployable
     assert agent5.count("paper, agent 5, true-class confidence | 0.53 | 0.64 (+0.11)") == 1
+
+
+def test_a_run_that_spells_c_diff_still_reports_and_evaluates(tiny_run: Path, tmp_path: Path):
+    """Run folders made before ``c_diff`` became ``cdiff`` (steps.csv, metrics.json,
+    summary.json): the report is the same, and their metrics are reused, not recomputed."""
+    import shutil
+
+    from nbv.evaluate.report import build_markdown
+
+    if not (tiny_run / "eval" / "agent4" / "summary.json").exists():
+        pytest.skip("needs the evaluation of test_agent_evaluation_and_report")
+    old = shutil.copytree(tiny_run, tmp_path / "old")
+    changed = 0
+    for f in [*(old / "eval").rglob("*.json"), *(old / "eval").rglob("steps.csv")]:
+        text = f.read_text()
+        f.write_text(text.replace('"cdiff"', '"c_diff"').replace("cdiff,", "c_diff,"))
+        changed += f.read_text() != text
+    assert changed >= 3
+    assert build_markdown(old).replace(str(old), "R") == build_markdown(tiny_run).replace(
+        str(tiny_run), "R"
+    )
+    before = (old / "eval" / "agent4" / "agent" / "metrics.json").read_text()
+    assert main(["evaluate", "--agent", "agent4", "--run", str(old)]) == 0
+    assert (old / "eval" / "agent4" / "agent" / "metrics.json").read_text() == before
 
 
 def test_missing_prerequisites_are_clear(tmp_path: Path, capsys):
@@ -451,8 +475,8 @@ def test_image_sets_in_the_hand_view(tmp_path: Path):
             ["dataset.poses=10", f"scene.camera.view={view}", "scene.camera.window_m=0.25"],
         )
         manifest = generate_dataset(cfg, run)
-        assert manifest["view"] == view
-        assert manifest["window_m"] == (0.25 if view == "hand" else None)
+        assert manifest.view == view
+        assert manifest.window_m == (0.25 if view == "hand" else None)
         images = load_image_set(run, "objects", cfg).images[np.arange(10 * 3)]
         dark = (images < 250).any(axis=3)  # object pixels (white background)
         filled[view] = dark.mean()

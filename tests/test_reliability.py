@@ -269,6 +269,33 @@ def test_os_errors_and_damaged_files_are_one_line(tmp_path: Path, capsys):
         record_time(run, "x", 1.0)
 
 
+def test_a_stage_result_file_is_read_back_checked(tiny_run: Path, tmp_path: Path, capsys):
+    """Every stage's JSON result goes through its record: the same record back, a file from an
+    earlier version without the newer keys loads with their defaults, and a damaged or foreign
+    file is a one-line error naming it, also through the CLI."""
+    from nbv.results import ImageSetManifest
+
+    path = tiny_run / "images" / "manifest.json"
+    manifest = ImageSetManifest.load(path)
+    assert manifest.images_per_set == manifest.poses * 3 and manifest.sets == ["objects", "robot"]
+    copy = tmp_path / "manifest.json"
+    manifest.to_json(copy)
+    assert copy.read_bytes() == path.read_bytes()
+    data = json.loads(path.read_text())
+    older = {k: v for k, v in data.items() if k not in ("view", "window_m")}
+    copy.write_text(json.dumps(older))
+    assert ImageSetManifest.load(copy) == ImageSetManifest(**{**older, "view": "full"})
+    for bad in ({**data, "extra": 1}, {k: v for k, v in data.items() if k != "chunks"}, [1]):
+        copy.write_text(json.dumps(bad))
+        with pytest.raises(DataError, match="image-set manifest .* is damaged"):
+            ImageSetManifest.load(copy)
+    run = shutil.copytree(tiny_run, tmp_path / "run")
+    (run / "images" / "manifest.json").write_text(json.dumps({"sets": ["objects"]}))
+    assert main(["classifier", "train", "--model", "robot", "--run", str(run)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "manifest.json" in err and "Traceback" not in err
+
+
 def test_sigterm_is_an_interruption(tmp_path: Path):
     run = tmp_path / "r"
     proc = subprocess.Popen(

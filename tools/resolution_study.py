@@ -4,7 +4,7 @@ For every cell (image size x BasicNet width) it trains M(S_objects) and M(S_robo
 preset's recipe (same poses; the epochs may be lowered for the study, the same for every cell) and
 records: test accuracy of M(S_objects) on the object-only set and of M(S_robot) on the robot set
 (plus the cross-set numbers and per-class accuracy), training wall time, image-set generation
-time, and inference ms per image (batch 1 and 64, Predictor fast="auto" and "fp32").
+time, and inference ms per image (batch 1 and 64, Predictor inference="auto" and "fp32").
 
 Layout under --root (default runs/study, git-ignored):
   data_s<px>/                 one run folder per image size that owns the image sets
@@ -151,6 +151,7 @@ def top_confusions(cm: Any, names: list[str], k: int = 5) -> list[dict[str, Any]
 def ensure_dataset(
     root: Path, size: int, base: list[str], results: dict[str, Any]
 ) -> tuple[Path, dict[str, Any]]:
+    from nbv.results import ImageSetManifest
     from nbv.run import RunLayout, open_run
 
     run = root / f"data_s{size}"
@@ -165,15 +166,15 @@ def ensure_dataset(
         # so a second image size in this process would render at the first one's size.
         nbv = Path(sys.executable).with_name("nbv")
         subprocess.run([str(nbv), "dataset", "generate", "--run", str(run)], check=True)
-        manifest = json.loads(manifest_path.read_text())
+        manifest = ImageSetManifest.load(manifest_path)
         timings = json.loads(RunLayout(run).timings.read_text())
         entry = {
             "run": str(run.relative_to(ROOT)) if run.is_relative_to(ROOT) else str(run),
             "seconds": timings["dataset"],
-            "images_per_set": cfg.dataset.poses * len(manifest["class_names"]),
-            "sets": manifest["sets"],
-            "workers": manifest["workers"],
-            "resampled": manifest["resampled"],
+            "images_per_set": manifest.images_per_set,
+            "sets": manifest.sets,
+            "workers": manifest.workers,
+            "resampled": manifest.resampled,
         }
         results["datasets"][str(size)] = entry
     return run, entry
@@ -225,8 +226,8 @@ def run_cell(
         wall = time.perf_counter() - t0
         ckpt = RunLayout(run).classifier(model).best
         torch.set_num_threads(threads)
-        ref = Predictor.from_checkpoint(ckpt, device="cpu", fast="fp32", threads=threads)
-        fast = Predictor.from_checkpoint(ckpt, device="cpu", fast="auto", threads=threads)
+        ref = Predictor.from_checkpoint(ckpt, device="cpu", inference="fp32", threads=threads)
+        fast = Predictor.from_checkpoint(ckpt, device="cpu", inference="auto", threads=threads)
         entry: dict[str, Any] = {
             "train_seconds": round(result.seconds, 1),
             "train_wall_seconds": round(wall, 1),
@@ -235,7 +236,7 @@ def run_cell(
             "best_epoch": result.best_epoch,
             "best_val_accuracy": round(100.0 * result.best_val_accuracy, 2),
             "stopped_early": result.stopped_early,
-            "auto_mode": fast.mode,
+            "auto_mode": fast.inference,
             "test": {},
         }
         for set_name, data in sets.items():

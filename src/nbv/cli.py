@@ -175,10 +175,10 @@ def cmd_dataset_generate(args: argparse.Namespace) -> None:
 
     run, cfg = _run(args)
     m = generate_dataset(cfg, run)
-    r = m["resampled"]
+    r = m.resampled
     print(
-        f"image sets {', '.join(m['sets'])}: {m['poses']} poses x {len(m['class_names'])} classes at "
-        f"{m['size_px']} px in {RunLayout(run).images} (resampled: {r['unreachable']} unreachable, "
+        f"image sets {', '.join(m.sets)}: {m.poses} poses x {len(m.class_names)} classes at "
+        f"{m.size_px} px in {RunLayout(run).images} (resampled: {r['unreachable']} unreachable, "
         f"{r['out_of_view']} out of view, {r['occluded']} occluded)"
     )
 
@@ -242,7 +242,7 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
     for p, h in s.policies.items():
         print(
             f"{p:<12} {'yes' if h['deployable'] else 'no':>10} {h['new_views_per_episode']:>9.1f} "
-            f"{h['c_diff']['best']:>+11.3f} {100 * h['accuracy_start_view']:>8.1f}% "
+            f"{h['cdiff']['best']:>+11.3f} {100 * h['accuracy_start_view']:>8.1f}% "
             f"{100 * h['accuracy_fused']:>8.1f}% {100 * h['accuracy_most_confident']:>8.1f}% "
             f"{100 * h['accuracy_best_pose_oracle']:>15.1f}%"
         )

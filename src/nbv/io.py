@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import tempfile
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager, suppress
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import Any, BinaryIO, ClassVar, TypeVar
 
 import numpy as np
 
@@ -141,6 +142,45 @@ def load_npy(path: Path | str, mmap: bool = True) -> np.ndarray:
             f"dataset chunk {str(path)!r} is truncated or corrupted ({exc}); delete it and rerun the "
             "same command to regenerate it"
         ) from None
+
+
+_R = TypeVar("_R", bound="JsonRecord")
+
+
+class JsonRecord:
+    """A stage's result as a dataclass that is one JSON file of the run: ``to_json`` writes it
+    atomically, ``load`` reads it back and checks it has exactly the dataclass's fields (those
+    with a default may be missing: files written before the field existed), so a damaged or
+    foreign file is a one-line :class:`DataError` and not a ``KeyError`` later."""
+
+    #: what the file is, for error messages ("agent training summary")
+    WHAT: ClassVar[str] = "run file"
+
+    def to_json(self, path: Path | str) -> None:
+        atomic_write_json(path, dataclasses.asdict(self))  # type: ignore[call-overload]
+
+    @classmethod
+    def upgrade(cls, data: Any) -> Any:
+        """The file's content as this version names it (a record whose format changed
+        overrides this)."""
+        return data
+
+    @classmethod
+    def load(cls: type[_R], path: Path | str) -> _R:
+        data = cls.upgrade(read_json(path, cls.WHAT))
+        fields = dataclasses.fields(cls)  # type: ignore[arg-type]
+        needed = {
+            f.name
+            for f in fields
+            if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+        }
+        if (
+            not isinstance(data, dict)
+            or not needed <= set(data)
+            or not set(data) <= {f.name for f in fields}
+        ):
+            raise DataError(f"{cls.WHAT} {str(path)!r} is damaged; delete it and rerun")
+        return cls(**data)
 
 
 def _json_default(obj: Any) -> Any:

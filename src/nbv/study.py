@@ -5,24 +5,28 @@ The CLI calls exactly one of these per command; ``reproduce`` calls them in orde
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal
+from typing import Any, Literal
 
 import numpy as np
 
 from nbv import paper
-from nbv.config import ExperimentConfig, agent_folder_name, view_words, with_overrides
+from nbv.config import ExperimentConfig, agent_folder_name, with_overrides
 from nbv.errors import ConfigError, DataError
 from nbv.io import atomic_write_csv, atomic_write_json, atomic_write_text
 from nbv.paper import MODEL_LABELS
+from nbv.results import (
+    RENAMED,
+    ClassifierAccuracy,
+    EvalSummary,
+    ImageSetManifest,
+    TrainingSummary,
+    load_policy_metrics,
+)
 from nbv.run import RunLayout
-
-if TYPE_CHECKING:
-    from nbv.agent.sac import TrainingSummary
 
 MODEL_TRAIN_SET = {"objects": "objects", "robot": "robot", "robot_pre": "robot"}
 
@@ -45,7 +49,7 @@ def record_time(run: Path, stage: str, seconds: float, path: Path | None = None)
 
 
 # ----------------------------------------------------------------------------- image sets
-def generate_dataset(cfg: ExperimentConfig, run: Path) -> dict[str, Any]:
+def generate_dataset(cfg: ExperimentConfig, run: Path) -> ImageSetManifest:
     from tqdm import tqdm
 
     from nbv.data.generate import generate_image_sets
@@ -106,7 +110,7 @@ def train_model(cfg: ExperimentConfig, run: Path, model: str) -> Any:
     return result
 
 
-def evaluate_classifiers(cfg: ExperimentConfig, run: Path) -> dict[str, Any]:
+def evaluate_classifiers(cfg: ExperimentConfig, run: Path) -> ClassifierAccuracy:
     """Every trained model on both test sets: the paper's table, per-class accuracy, confusion
     matrices (PNG + CSV) and UMAP embeddings of the softmax outputs."""
     from nbv.classifier import Predictor
@@ -117,19 +121,12 @@ def evaluate_classifiers(cfg: ExperimentConfig, run: Path) -> dict[str, Any]:
     t0 = time.perf_counter()
     sets = {s: load_image_set(run, s, cfg) for s in ("objects", "robot") if s in cfg.dataset.sets}
     layout = RunLayout(run)
-    results: dict[str, Any] = {
-        "preset": cfg.name,
-        "image_size_px": cfg.scene.camera.size_px,
-        "view": cfg.scene.camera.view,
-        "window_m": cfg.scene.camera.window_used_m,
-        "width": cfg.classifier.width,
-        "models": {},
-    }
+    models: dict[str, dict[str, dict[str, Any]]] = {}
     for model in MODEL_TRAIN_SET:
         ckpt = layout.classifier(model).best
         if not ckpt.exists():
             continue
-        predictor = Predictor.from_checkpoint(ckpt, device=cfg.classifier.device, fast="fp32")
+        predictor = Predictor.from_checkpoint(ckpt, device=cfg.classifier.device, inference="fp32")
         entry: dict[str, Any] = {}
         for set_name, data in sets.items():
             te = data.indices("test")
@@ -171,32 +168,21 @@ def evaluate_classifiers(cfg: ExperimentConfig, run: Path) -> dict[str, Any]:
                 "n_test": int(len(y)),
                 "paper": paper.ACCURACY[model][set_name],
             }
-        results["models"][model] = entry
-    if not results["models"]:
+        models[model] = entry
+    if not models:
         raise DataError(f"no trained classifier in {str(run)!r}: run `nbv classifier train` first")
-    atomic_write_json(layout.accuracy_json, results)
-    atomic_write_text(layout.accuracy_md, accuracy_markdown(results))
+    results = ClassifierAccuracy(
+        preset=cfg.name,
+        image_size_px=cfg.scene.camera.size_px,
+        view=cfg.scene.camera.view,
+        window_m=cfg.scene.camera.window_used_m,
+        width=cfg.classifier.width,
+        models=models,
+    )
+    results.to_json(layout.accuracy_json)
+    atomic_write_text(layout.accuracy_md, results.markdown())
     record_time(run, "classifier_evaluate", time.perf_counter() - t0)
     return results
-
-
-def accuracy_markdown(results: dict[str, Any]) -> str:
-    lines = [
-        f"Classifier accuracy (%) on the test sets, preset `{results['preset']}` "
-        f"({results['image_size_px']} px, {view_words(results.get('view', 'full'), results.get('window_m'))}, "
-        f"width x{results['width']}); "
-        "paper (224 px, full frame, full width) in brackets.",
-        "",
-        "| model | object-only set (S_objects) | robot set (S_robot) |",
-        "|---|---|---|",
-    ]
-    for model, entry in results["models"].items():
-        cells = []
-        for s in ("objects", "robot"):
-            e = entry.get(s)
-            cells.append(f"{e['accuracy']:.2f} ({e['paper']:.2f})" if e else "-")
-        lines.append(f"| {MODEL_LABELS[model]} | {cells[0]} | {cells[1]} |")
-    return "\n".join(lines) + "\n"
 
 
 # ----------------------------------------------------------------------------- agents, evaluation
@@ -242,26 +228,6 @@ def train_agent(
     return summary
 
 
-@dataclass(frozen=True)
-class EvalSummary:
-    """What ``evaluate_agent`` returns and writes to ``eval/<agent>/summary.json``: the setting,
-    each policy's headline numbers and the agent's paired differences to each baseline."""
-
-    agent: str
-    preset: str
-    mode: str
-    classifier: str
-    observation: str
-    episodes_per_object: int
-    steps: int
-    greedy_candidates: int
-    policies: dict[str, dict[str, Any]]
-    agent_minus_policy_fused: dict[str, dict[str, Any]]
-
-    def to_json(self, path: Path) -> None:
-        atomic_write_json(path, dataclasses.asdict(self))
-
-
 def evaluate_agent(cfg: ExperimentConfig, run: Path, agent: str) -> EvalSummary:
     """The agent and every baseline on the same saved start poses (one list per scene mode, so
     every agent of a mode and its baselines see the same starts): ``eval/<agent>/<policy>/``
@@ -277,7 +243,7 @@ def evaluate_agent(cfg: ExperimentConfig, run: Path, agent: str) -> EvalSummary:
     from nbv.evaluate import plots
     from nbv.evaluate.metrics import evaluate_episodes, to_episodes
     from nbv.evaluate.rollout import rollout
-    from nbv.io import file_sha256, read_json
+    from nbv.io import file_sha256
     from nbv.policies import BASELINES, DESCRIPTIONS, knowledge
 
     name, acfg = agent_config(cfg, agent)
@@ -307,7 +273,7 @@ def evaluate_agent(cfg: ExperimentConfig, run: Path, agent: str) -> EvalSummary:
             if policy_name == "agent":
                 inputs["agent_sha256"] = file_sha256(best)
             if files.metrics(policy_name).exists():
-                done = read_json(files.metrics(policy_name), "evaluation metrics")
+                done = load_policy_metrics(files.metrics(policy_name))
                 if done.get("inputs") == inputs:
                     results[policy_name] = done
                     continue
@@ -411,7 +377,7 @@ def _headline(m: dict[str, Any]) -> dict[str, Any]:
     )
     return {
         **{k: m[k] for k in keys},
-        "c_diff": m["c_diff"]["mean"],
+        "cdiff": m["cdiff"]["mean"],
         "conf_true": m["conf_true"]["mean"],
         "accuracy_most_confident": av["most_confident"][-1],
         "accuracy_fused": av["fused"][-1],
@@ -430,11 +396,11 @@ def read_steps(path: Path) -> dict[str, np.ndarray]:
     for k in rows[0]:
         vals = [r[k] for r in rows]
         try:
-            out[k] = np.array(
+            out[RENAMED.get(k, k)] = np.array(
                 [float(v) if v not in ("True", "False") else v == "True" for v in vals]
             )
         except ValueError:
-            out[k] = np.array(vals)
+            out[RENAMED.get(k, k)] = np.array(vals)
     return out
 
 

@@ -13,10 +13,8 @@ Layout of one agent: ``agents/<name>/``
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -33,6 +31,7 @@ from nbv.io import (
     file_sha256,
     read_json,
 )
+from nbv.results import TrainingSummary
 from nbv.run import AgentFiles, RunLayout
 from nbv.seeding import make_rng
 
@@ -103,40 +102,6 @@ def run_validation(
         per_object[int(obj)].append(float(np.mean(cdiffs)))
     means = np.array([np.mean(v) for v in per_object])
     return float(means.mean()), means
-
-
-@dataclass(frozen=True)
-class TrainingSummary:
-    """What ``train`` returns and writes to ``training.json``."""
-
-    agent: str
-    steps: int
-    seconds: float
-    steps_per_second_this_call: float
-    best_validation_mean_cdiff: float
-    final_validation_mean_cdiff: float
-    observation: str
-    mode: str
-    classifier: str
-    steps_per_episode: int
-    n_envs: int
-    vec_env: str
-
-    def to_json(self, path: Path) -> None:
-        atomic_write_json(path, dataclasses.asdict(self))
-
-    @classmethod
-    def load(cls, path: Path) -> TrainingSummary:
-        """Read ``training.json``; a damaged or foreign file is a one-line error."""
-        data = read_json(path, "agent training summary")
-        names = [f.name for f in dataclasses.fields(cls)]
-        if (
-            not isinstance(data, dict)
-            or set(data) != set(names)
-            or not isinstance(data["steps"], int)
-        ):
-            raise DataError(f"agent training summary {str(path)!r} is damaged; delete it and rerun")
-        return cls(**data)
 
 
 def train(

@@ -38,13 +38,13 @@ class _Model:
     """A BasicNet predictor for benchmarking: the run's trained one if given, else untrained."""
 
     @staticmethod
-    def make(cfg: ExperimentConfig, n_classes: int, fast: str, run: Path | None) -> Any:
+    def make(cfg: ExperimentConfig, n_classes: int, inference: str, run: Path | None) -> Any:
         from nbv.classifier import BasicNet, Predictor
 
         ckpt = RunLayout(run).classifier("objects").best if run else None
         if ckpt is not None and ckpt.exists():
             return Predictor.from_checkpoint(
-                ckpt, device=cfg.classifier.device, fast=fast, threads=1
+                ckpt, device=cfg.classifier.device, inference=inference, threads=1
             )
         net = BasicNet(
             n_classes,
@@ -52,7 +52,7 @@ class _Model:
             width=cfg.classifier.width,
             image_size_px=cfg.scene.camera.size_px,
         )
-        return Predictor(net, device=cfg.classifier.device, fast=fast, threads=1)
+        return Predictor(net, device=cfg.classifier.device, inference=inference, threads=1)
 
 
 def bench_components(cfg: ExperimentConfig, repeats: int, run: Path | None) -> dict[str, Any]:
@@ -92,16 +92,16 @@ def bench_components(cfg: ExperimentConfig, repeats: int, run: Path | None) -> d
         image = robot.render()
     n = robot.n_classes
     batch = np.repeat(image[None], 64, axis=0)
-    for fast in ("reference", "fp32", "bf16", "auto"):
-        p = _Model.make(cfg, n, fast, run)
-        out[f"classifier_ms_b1_{fast}"] = _median_ms(
+    for path in ("reference", "fp32", "bf16", "auto"):
+        p = _Model.make(cfg, n, path, run)
+        out[f"classifier_ms_b1_{path}"] = _median_ms(
             lambda p=p: p.predict_proba(image[None]), repeats
         )
-        out[f"classifier_ms_per_image_b64_{fast}"] = (
+        out[f"classifier_ms_per_image_b64_{path}"] = (
             _median_ms(lambda p=p: p.predict_proba(batch), max(3, repeats // 10)) / 64
         )
-        if fast == "auto":
-            out["classifier_auto_mode"] = p.mode
+        if path == "auto":
+            out["classifier_auto_mode"] = p.inference
     return out
 
 
@@ -248,11 +248,11 @@ def bench_agreement(cfg: ExperimentConfig, run: Path) -> dict[str, Any]:
         parts.append(np.asarray(data.images.take(data.indices("test"))[:]))
     images = np.concatenate(parts)
     ckpt = RunLayout(run).classifier("objects").best
-    ref = Predictor.from_checkpoint(ckpt, device="cpu", fast="reference", threads=1)
+    ref = Predictor.from_checkpoint(ckpt, device="cpu", inference="reference", threads=1)
     out: dict[str, Any] = {"agreement_test_images": len(images)}
-    for fast in ("fp32", "bf16"):
-        out[f"agreement_{fast}_vs_reference"] = agreement(
-            Predictor.from_checkpoint(ckpt, device="cpu", fast=fast, threads=1), ref, images
+    for path in ("fp32", "bf16"):
+        out[f"agreement_{path}_vs_reference"] = agreement(
+            Predictor.from_checkpoint(ckpt, device="cpu", inference=path, threads=1), ref, images
         )
     return out
 
@@ -344,7 +344,7 @@ def bench_generation(cfg: ExperimentConfig, tmp: Path, workers: int) -> float:
     t = time.perf_counter()
     manifest = generate_image_sets(g, run)
     seconds = time.perf_counter() - t
-    n_images = manifest["poses"] * len(manifest["class_names"]) * len(manifest["sets"])
+    n_images = manifest.images_per_set * len(manifest.sets)
     return n_images / seconds
 
 

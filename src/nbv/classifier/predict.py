@@ -25,7 +25,8 @@ from nbv.classifier.basicnet import Unit, preprocess
 from nbv.classifier.checkpoint import load_checkpoint, model_from_checkpoint
 
 FastMode = Literal["auto", "reference", "fp32", "bf16"]
-FAST_MODES: tuple[str, ...] = ("auto", "reference", "fp32", "bf16")
+#: the values of ``classifier.inference`` and of ``Predictor(inference=...)``
+INFERENCE_PATHS: tuple[str, ...] = ("auto", "reference", "fp32", "bf16")
 
 # ----------------------------------------------------------------------------- devices
 
@@ -121,7 +122,7 @@ class Predictor:
         model: a BasicNet (or any module mapping normalised NCHW floats to logits). It is copied,
             never modified.
         device: ``"auto"`` (CUDA when available), ``"cpu"``, ``"cuda"``, ``"cuda:N"``.
-        fast: ``"reference"`` = the plain float32 model (eval mode, inference mode only);
+        inference: the inference path (config key ``classifier.inference``): ``"reference"`` = the plain float32 model (eval mode, inference mode only);
             ``"fp32"`` = BN folded + channels_last, run as a frozen TorchScript graph
             (``torch.jit.optimize_for_inference``: conv+ReLU fused, no Python per layer; ~15 %
             faster at batch 1 here; the eager module is used if tracing fails); ``"bf16"`` = BN
@@ -137,13 +138,15 @@ class Predictor:
         self,
         model: nn.Module,
         device: str | torch.device = "auto",
-        fast: str = "auto",
+        inference: str = "auto",
         threads: int = 0,
         batch_size: int = 256,
         class_names: Sequence[str] | None = None,
     ) -> None:
-        if fast not in FAST_MODES:
-            raise ValueError(f"fast must be one of {', '.join(FAST_MODES)} (got {fast!r})")
+        if inference not in INFERENCE_PATHS:
+            raise ValueError(
+                f"inference must be one of {', '.join(INFERENCE_PATHS)} (got {inference!r})"
+            )
         if threads < 0:
             raise ValueError(f"threads must be >= 0 (got {threads})")
         if batch_size < 1:
@@ -151,20 +154,21 @@ class Predictor:
         if threads > 0:
             torch.set_num_threads(threads)
         self.device = resolve_device(device)
-        if fast == "auto":
-            fast = "bf16" if bf16_is_fast(self.device) else "fp32"
-        self.mode: str = fast
+        if inference == "auto":
+            inference = "bf16" if bf16_is_fast(self.device) else "fp32"
+        #: the inference path in use ("auto" resolved)
+        self.inference: str = inference
         self.batch_size = batch_size
         net = copy.deepcopy(model).eval()
-        if fast != "reference":
+        if inference != "reference":
             net = fold_batchnorm(net)
         net = net.to(self.device)
-        if fast != "reference":
+        if inference != "reference":
             net = net.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
         for p in net.parameters():
             p.requires_grad_(False)
         self.model = net
-        self.use_bf16 = fast == "bf16"
+        self.use_bf16 = inference == "bf16"
         # fp32 only: frozen graphs per input shape (C, H, W), made on first use
         self._graphs: dict[tuple[int, ...], Any] = {}
         self.n_classes = int(getattr(model, "n_classes", 0)) or None
@@ -175,7 +179,7 @@ class Predictor:
         cls,
         path: Path | str,
         device: str | torch.device = "auto",
-        fast: str = "auto",
+        inference: str = "auto",
         threads: int = 0,
         batch_size: int = 256,
     ) -> Predictor:
@@ -183,7 +187,7 @@ class Predictor:
         data = load_checkpoint(path)
         model = model_from_checkpoint(data, path)
         names = data.get("class_names")
-        return cls(model, device, fast, threads, batch_size, class_names=names)
+        return cls(model, device, inference, threads, batch_size, class_names=names)
 
     def predict_proba(self, images_uint8_nhwc: np.ndarray) -> np.ndarray:
         """Softmax probabilities (N, C) float32 for uint8 images (N, H, W, 3) or one (H, W, 3)."""
@@ -203,7 +207,7 @@ class Predictor:
         return np.concatenate(out, axis=0).astype(np.float32, copy=False)
 
     def _forward(self, x: torch.Tensor) -> torch.Tensor:
-        if self.mode != "fp32":
+        if self.inference != "fp32":
             return self.model(x)
         key = tuple(x.shape[1:])
         graph = self._graphs.get(key)
@@ -231,7 +235,7 @@ class Predictor:
         return self.predict_proba(images_uint8_nhwc).argmax(axis=1)
 
     def __repr__(self) -> str:
-        return f"Predictor(device={self.device}, mode={self.mode}, batch_size={self.batch_size})"
+        return f"Predictor(device={self.device}, inference={self.inference}, batch_size={self.batch_size})"
 
 
 def agreement(

@@ -29,11 +29,10 @@ from nbv.errors import ConfigError, DataError
 from nbv.io import (
     atomic_save_npy,
     atomic_save_npz,
-    atomic_write_json,
     file_sha256,
     load_npy,
-    read_json,
 )
+from nbv.results import ImageSetManifest
 from nbv.run import ImageFiles, RunLayout
 from nbv.seeding import make_rng
 
@@ -197,7 +196,7 @@ def generate_image_sets(
     run: Path,
     progress: Callable[[int, int], None] | None = None,
     workers: int | None = None,
-) -> dict[str, Any]:
+) -> ImageSetManifest:
     """Generate (or finish) the image sets of ``run``; return the manifest."""
     from nbv.objects import ObjectSet
 
@@ -235,26 +234,26 @@ def generate_image_sets(
     for c in range(total):
         with np.load(layout.meta(c)) as z:
             stats += z["stats"]
-    manifest = {
-        "class_names": list(names),
-        "sets": list(cfg.dataset.sets),
-        "poses": cfg.dataset.poses,
-        "size_px": cfg.scene.camera.size_px,
-        "view": cfg.scene.camera.view,
-        "window_m": cfg.scene.camera.window_used_m,
-        "chunks": total,
-        "poses_per_chunk": poses_per_chunk(cfg, len(names)),
-        "seed": cfg.seed,
-        "split_fractions": list(cfg.dataset.split),
-        "resampled": {
+    manifest = ImageSetManifest(
+        class_names=list(names),
+        sets=list(cfg.dataset.sets),
+        poses=cfg.dataset.poses,
+        size_px=cfg.scene.camera.size_px,
+        view=cfg.scene.camera.view,
+        window_m=cfg.scene.camera.window_used_m,
+        chunks=total,
+        poses_per_chunk=poses_per_chunk(cfg, len(names)),
+        seed=cfg.seed,
+        split_fractions=list(cfg.dataset.split),
+        resampled={
             "unreachable": int(stats[0]),
             "out_of_view": int(stats[1]),
             "occluded": int(stats[2]),
         },
-        "seconds_this_call": round(time.perf_counter() - started, 2),
-        "workers": n_workers,
-    }
-    atomic_write_json(layout.manifest, manifest)
+        seconds_this_call=round(time.perf_counter() - started, 2),
+        workers=n_workers,
+    )
+    manifest.to_json(layout.manifest)
     return manifest
 
 
@@ -329,16 +328,12 @@ def load_image_set(run: Path, set_name: str, cfg: ExperimentConfig) -> ImageSet:
         raise DataError(
             f"no image sets in {str(run)!r}: run `nbv dataset generate --run {run}` first"
         )
-    manifest = read_json(layout.manifest, "image-set manifest")
-    if not isinstance(manifest, dict) or not {"sets", "chunks", "class_names"} <= set(manifest):
-        raise DataError(
-            f"image-set manifest {str(layout.manifest)!r} is damaged: rerun `nbv dataset generate --run {run}`"
-        )
-    if set_name not in manifest["sets"]:
+    manifest = ImageSetManifest.load(layout.manifest)
+    if set_name not in manifest.sets:
         raise ConfigError(
-            f"image set {set_name!r} was not generated in {str(run)!r} (sets: {manifest['sets']})"
+            f"image set {set_name!r} was not generated in {str(run)!r} (sets: {manifest.sets})"
         )
-    total = manifest["chunks"]
+    total = manifest.chunks
     for c in range(total):
         problem = chunk_problem(layout, c, (set_name,))
         if problem:
@@ -358,7 +353,7 @@ def load_image_set(run: Path, set_name: str, cfg: ExperimentConfig) -> ImageSet:
             f"image set {set_name!r} in {str(run)!r}: images and metadata disagree; delete images/ and rerun"
         )
     split = split_of_poses(cfg)[merged["pose_id"]]
-    return ImageSet(set_name, images, merged["label"], split, merged, manifest["class_names"])
+    return ImageSet(set_name, images, merged["label"], split, merged, manifest.class_names)
 
 
 def export_png(

@@ -15,7 +15,7 @@ def load_classifier(
     cfg: ExperimentConfig, classifier: Any, run: str | Path | None, threads: int
 ) -> Any:
     """``classifier`` if it is a model; else a Predictor for that checkpoint path, or for the
-    run's ``classifiers/<env.classifier>/best.pt`` when None (device and fast path from ``cfg``)."""
+    run's ``classifiers/<env.classifier>/best.pt`` when None (device and inference path from ``cfg``)."""
     if classifier is not None and not isinstance(classifier, (str, Path)):
         if not hasattr(classifier, "predict_proba"):
             raise TypeError("classifier must have predict_proba(images) -> probabilities")
@@ -38,7 +38,7 @@ def load_classifier(
     return Predictor.from_checkpoint(
         classifier,
         device=cfg.classifier.device,
-        fast=cfg.classifier.inference,
+        inference=cfg.classifier.inference,
         threads=threads,
     )
 

@@ -23,7 +23,7 @@ class Episodes(NamedTuple):
 
     object: np.ndarray  # (E,)
     true: np.ndarray  # (E,)
-    c_diff: np.ndarray  # (E, T+1)
+    cdiff: np.ndarray  # (E, T+1)
     conf_true: np.ndarray  # (E, T+1)
     max_prob: np.ndarray  # (E, T+1)
     pred: np.ndarray  # (E, T+1)
@@ -36,7 +36,7 @@ class Episodes(NamedTuple):
     present: np.ndarray  # (E, T+1) bool: False for the padding of an episode that ended early
 
 
-_STEP_COLUMNS = ("c_diff", "conf_true", "max_prob", "pred", "new_view", "reachable", "in_view")
+_STEP_COLUMNS = ("cdiff", "conf_true", "max_prob", "pred", "new_view", "reachable", "in_view")
 
 
 def to_episodes(table: dict[str, np.ndarray]) -> Episodes:
@@ -73,7 +73,7 @@ def to_episodes(table: dict[str, np.ndarray]) -> Episodes:
     return Episodes(
         uniq[:, 0].astype(np.int64),
         true,
-        out["c_diff"],
+        out["cdiff"],
         out["conf_true"],
         out["max_prob"],
         out["pred"].astype(np.int64),
@@ -93,14 +93,14 @@ def best_step(ep: Episodes, k: int | None = None) -> np.ndarray:
     candidate, so the best change can be negative. As in the paper, every view after an action
     is a candidate, a view cut by the image border too; a refused action leaves the previous
     view, which is then the view after that action."""
-    k = ep.c_diff.shape[1] - 1 if k is None else k
+    k = ep.cdiff.shape[1] - 1 if k is None else k
     if k < 1:
         raise ValueError("the best pose needs at least one action")
-    return 1 + np.argmax(ep.c_diff[:, 1 : k + 1], axis=1)
+    return 1 + np.argmax(ep.cdiff[:, 1 : k + 1], axis=1)
 
 
 def paper_table(ep: Episodes, metric: str) -> dict[str, Any]:
-    """The paper's evaluation table for ``metric`` (``c_diff`` or ``conf_true``): per object the
+    """The paper's evaluation table for ``metric`` (``cdiff`` or ``conf_true``): per object the
     start value, first chosen pose (value, change), best pose (value, change; chosen with the
     label among actions 1..T), steps to the best pose (the mean of the per-episode integer step
     1..T); and the mean over objects of each column (the paper: 4.28 steps = 77 / 18)."""
@@ -157,7 +157,7 @@ DECISION_RULES = ("most_confident", "fused", "oracle_best")
 
 def accuracy_vs_actions(ep: Episodes) -> dict[str, list[float]]:
     """Accuracy of each decision rule after k = 0..T actions."""
-    T = ep.c_diff.shape[1]
+    T = ep.cdiff.shape[1]
     return {
         rule: [float(np.mean(decide(ep, k, rule) == ep.true)) for k in range(T)]
         for rule in DECISION_RULES
@@ -179,7 +179,7 @@ def bootstrap_ci(
 
 
 def accuracy_ci_vs_actions(ep: Episodes) -> dict[str, list[list[float]]]:
-    T = ep.c_diff.shape[1]
+    T = ep.cdiff.shape[1]
     return {
         rule: [list(bootstrap_ci(decide(ep, k, rule) == ep.true)) for k in range(T)]
         for rule in DECISION_RULES
@@ -188,7 +188,7 @@ def accuracy_ci_vs_actions(ep: Episodes) -> dict[str, list[list[float]]]:
 
 def evaluate_episodes(ep: Episodes, n_classes: int) -> dict[str, Any]:
     """Everything metrics.json holds for one policy."""
-    T = ep.c_diff.shape[1] - 1
+    T = ep.cdiff.shape[1] - 1
     best_pred = decide(ep, T, "oracle_best")
     taken = ep.present[:, 1:]  # actions actually taken (not the padding of an early end)
     reached = ep.reachable[:, 1:]
@@ -200,7 +200,7 @@ def evaluate_episodes(ep: Episodes, n_classes: int) -> dict[str, Any]:
         "out_of_view_actions": float(np.mean((reached & ~ep.in_view[:, 1:])[taken])),
         "renders_per_episode": float(ep.renders.mean()),
         "classifier_calls_per_episode": float(ep.classifier_calls.mean()),
-        "c_diff": paper_table(ep, "c_diff"),
+        "cdiff": paper_table(ep, "cdiff"),
         "conf_true": paper_table(ep, "conf_true"),
         "accuracy_start_view": float(np.mean(ep.pred[:, 0] == ep.true)),
         "accuracy_best_pose_oracle": float(np.mean(best_pred == ep.true)),

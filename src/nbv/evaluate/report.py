@@ -16,6 +16,7 @@ from nbv.errors import ConfigError, DataError
 from nbv.io import atomic_write_text
 from nbv.machine import machine_info
 from nbv.paper import MODEL_LABELS
+from nbv.results import EvalSummary, ImageSetManifest, TrainingSummary, load_policy_metrics
 from nbv.run import RunLayout
 
 #: The machine section of the report: these keys of :func:`nbv.machine.machine_info`.
@@ -40,8 +41,8 @@ def _pct(v: float | None) -> str:
 
 
 def _class_names(run: Path) -> list[str]:
-    manifest = _load(RunLayout(run).manifest)
-    return list(manifest["class_names"]) if manifest else []
+    path = RunLayout(run).manifest
+    return ImageSetManifest.load(path).class_names if path.exists() else []
 
 
 def seed_table(runs: list[Path]) -> list[str]:
@@ -54,9 +55,9 @@ def seed_table(runs: list[Path]) -> list[str]:
         for files in RunLayout(r).all_evaluations():
             if not files.summary.exists():
                 continue
-            s = _load(files.summary)
-            for policy, h in s["policies"].items():
-                by_key.setdefault((s["agent"], policy), []).append(h["accuracy_fused"])
+            s = EvalSummary.load(files.summary)
+            for policy, h in s.policies.items():
+                by_key.setdefault((s.agent, policy), []).append(h["accuracy_fused"])
     lines = [
         f"Accuracy % after all actions, fused probabilities (label-free), over {len(runs)} runs "
         "(seeds): mean [95 % t-interval].",
@@ -122,10 +123,10 @@ def build_markdown(run: Path, seeds: list[Path] | None = None) -> str:
             "|---|---|---|---|---|---|---|---|",
         ]
         for f in agents:
-            t = _load(f)
+            t = TrainingSummary.load(f)
             out.append(
-                f"| {t['agent']} | {t['classifier']} | {t['mode']} | {t['steps_per_episode']} | {t['observation']} | "
-                f"{t['steps']} | {t['steps_per_second_this_call']} | {t['final_validation_mean_cdiff']:+.3f} / {t['best_validation_mean_cdiff']:+.3f} |"
+                f"| {t.agent} | {t.classifier} | {t.mode} | {t.steps_per_episode} | {t.observation} | "
+                f"{t.steps} | {t.steps_per_second_this_call} | {t.final_validation_mean_cdiff:+.3f} / {t.best_validation_mean_cdiff:+.3f} |"
             )
         out += ["", f"The paper trained each agent for {paper.SAC.total_steps:,} steps.", ""]
         if layout.validation_figure.exists():
@@ -133,12 +134,14 @@ def build_markdown(run: Path, seeds: list[Path] | None = None) -> str:
     else:
         out += ["(no agent trained yet)", ""]
 
-    summaries = [_load(e.summary) for e in layout.all_evaluations() if e.summary.exists()]
+    summaries = [
+        EvalSummary.load(e.summary) for e in layout.all_evaluations() if e.summary.exists()
+    ]
     out += ["## 3. Evaluation", ""]
     if summaries:
         out += headline(summaries)
-    for s in summaries:
-        out += agent_section(run, s)
+    for summary in summaries:
+        out += agent_section(run, summary)
     if seeds:
         out += ["### Across seeds", "", *seed_table([run, *seeds])]
 
@@ -178,19 +181,19 @@ def _knows(h: dict[str, Any]) -> str:
     return "deployable" if not used else "uses " + ", ".join(used)
 
 
-def headline(summaries: list[dict[str, Any]]) -> list[str]:
+def headline(summaries: list[EvalSummary]) -> list[str]:
     """The comparison that matters: each deployable agent against random views and the fixed
     sweep on the same start poses (label-free decisions), with the paired difference."""
     rows = []
     for s in summaries:
-        if s["observation"] != "deployable":
+        if s.observation != "deployable":
             continue
-        paired = s.get("agent_minus_policy_fused", {})
+        paired = s.agent_minus_policy_fused
         for p in ("agent", "random", "sweep"):
-            h = s["policies"].get(p)
+            h = s.policies.get(p)
             if h is None:
                 continue
-            label = f"{s['agent']} (learned)" if p == "agent" else p
+            label = f"{s.agent} (learned)" if p == "agent" else p
             d = paired.get(p)
             diff = (
                 f"{100 * d['difference']:+.1f} [{100 * d['ci95'][0]:+.1f}, {100 * d['ci95'][1]:+.1f}]"
@@ -198,7 +201,7 @@ def headline(summaries: list[dict[str, Any]]) -> list[str]:
                 else "-"
             )
             rows.append(
-                f"| {s['mode']} | {label} | {_pct(h['accuracy_fused'])}{_ci(h)} | {diff} | "
+                f"| {s.mode} | {label} | {_pct(h['accuracy_fused'])}{_ci(h)} | {diff} | "
                 f"{_pct(h['accuracy_most_confident'])} | {h['new_views_per_episode']:.1f} | "
                 f"{_pct(h['refused_actions'])} |"
             )
@@ -226,38 +229,38 @@ def headline(summaries: list[dict[str, Any]]) -> list[str]:
     ]
 
 
-def agent_section(run: Path, s: dict[str, Any]) -> list[str]:
+def agent_section(run: Path, s: EvalSummary) -> list[str]:
     """The paper's table for one agent (the paper's own row beside agent 5 in robot mode only)
     and every policy's decisions, with what each policy knows and what it cost."""
-    agent = s["agent"]
+    agent = s.agent
     files = RunLayout(run).evaluation(agent)
-    m = _load(files.metrics("agent"))
-    h_agent = s["policies"].get("agent")
+    m = load_policy_metrics(files.metrics("agent")) if files.metrics("agent").exists() else None
+    h_agent = s.policies.get("agent")
     knows = _knows(h_agent) if h_agent else ""
     out = [
-        f"### {agent} ({s['mode']} mode, classifier {s['classifier']}, observation "
-        f"`{s['observation']}`{': ' + knows if knows else ''}; {s['episodes_per_object']} start "
-        f"poses per object, {s['steps']} actions)",
+        f"### {agent} ({s.mode} mode, classifier {s.classifier}, observation "
+        f"`{s.observation}`{': ' + knows if knows else ''}; {s.episodes_per_object} start "
+        f"poses per object, {s.steps} actions)",
         "",
     ]
     # the paper evaluated agent 5 (robot mode, M_pre(S_robot), the label in its observation)
     # only: its numbers stand beside that agent
     paper_agent = (
         agent.partition("-")[0] == "agent5"
-        and s["mode"] == "robot"
-        and s["observation"] in ("paper", "paper_code")
+        and s.mode == "robot"
+        and s.observation in ("paper", "paper_code")
     )
     if m:
-        ours, cd = m["conf_true"]["mean"], m["c_diff"]["mean"]
+        ours, cd = m["conf_true"]["mean"], m["cdiff"]["mean"]
         out += [
             "| | start | first pose (change) | best pose (change) | steps to best |",
             "|---|---|---|---|---|",
         ]
         if paper_agent:
-            p = paper.EVAL
+            pe = paper.EVAL
             out.append(
-                f"| paper, agent 5, true-class confidence | {p['start']:.2f} | {p['first']:.2f} (+{p['first_change']:.2f}) | "
-                f"{p['best']:.2f} (+{p['best_change']:.2f}) | {p['steps_to_best']:.2f} |"
+                f"| paper, agent 5, true-class confidence | {pe['start']:.2f} | {pe['first']:.2f} (+{pe['first_change']:.2f}) | "
+                f"{pe['best']:.2f} (+{pe['best_change']:.2f}) | {pe['steps_to_best']:.2f} |"
             )
         out += [
             f"| ours, true-class confidence | {ours['start']:.2f} | {ours['first']:.2f} ({ours['first_change']:+.2f}) | "
@@ -299,7 +302,7 @@ def agent_section(run: Path, s: dict[str, Any]) -> list[str]:
             )
         out += ["", "</details>", ""]
     out += [
-        f"Decisions after all {s['steps']} actions, for every policy on the same start poses, with "
+        f"Decisions after all {s.steps} actions, for every policy on the same start poses, with "
         "what each policy knows and what it cost per episode (renders and classifier calls "
         "include the look-ahead). Only the fused and most-confident columns are decisions a "
         "deployed system could make, and only by a policy marked deployable. New views: the "
@@ -309,13 +312,13 @@ def agent_section(run: Path, s: dict[str, Any]) -> list[str]:
         "| policy | what it does | what it knows | new views | refused % | renders | classifier calls | fused [95 % CI] | most confident view | start view only | best pose by C_diff (oracle) | mean best C_diff |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for p, h in s["policies"].items():
+    for p, h in s.policies.items():
         out.append(
             f"| {p} | {h['description']} | {_knows(h)} | {h['new_views_per_episode']:.1f} | "
             f"{_pct(h['refused_actions'])} | {h['renders_per_episode']:.1f} | "
             f"{h['classifier_calls_per_episode']:.1f} | {_pct(h['accuracy_fused'])}{_ci(h)} | "
             f"{_pct(h['accuracy_most_confident'])} | {_pct(h['accuracy_start_view'])} | "
-            f"{_pct(h['accuracy_best_pose_oracle'])} | {h['c_diff']['best']:+.3f} |"
+            f"{_pct(h['accuracy_best_pose_oracle'])} | {h['cdiff']['best']:+.3f} |"
         )
     out.append("")
     for fig in (

@@ -62,7 +62,7 @@ def _row(policy: str, obj: int, episode: int, step: int, info: dict[str, Any]) -
         "true_class": int(info["true_class"]),
         "predicted_class": int(info["predicted_class"]),
         "conf_true": float(info["conf_true"]),
-        "c_diff": float(info["cdiff"]),
+        "cdiff": float(info["cdiff"]),
         "max_prob": float(probs.max()),
         "reachable": bool(info["reachable"]),
         "in_view": bool(info["in_view"]),

@@ -1,0 +1,148 @@
+"""The result of each stage as a typed record: what the stage function returns and the one JSON
+file of the run folder it writes (``nbv/run.py`` owns where the file is, this module what is in
+it). The study, the CLI, the report and the tools read these, never the raw JSON.
+
+Each record checks its fields on ``load`` (:class:`nbv.io.JsonRecord`); a field with a default is
+one that files written by earlier versions do not have.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from nbv.config import view_words
+from nbv.errors import DataError
+from nbv.io import JsonRecord, read_json
+from nbv.paper import MODEL_LABELS
+
+#: names that run folders made by earlier versions spell otherwise (old -> new); files are read
+#: through :func:`renamed`, so an old run still evaluates and reports. ``c_diff`` became
+#: ``cdiff`` on 2026-12-18, the spelling of the config values, the env's info and training.json.
+RENAMED = {"c_diff": "cdiff"}
+
+
+def renamed(obj: Any) -> Any:
+    """``obj`` (JSON data, or the column names of a CSV as a dict) with the keys of
+    :data:`RENAMED` renamed, at every depth."""
+    if isinstance(obj, dict):
+        return {RENAMED.get(k, k): renamed(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [renamed(v) for v in obj]
+    return obj
+
+
+def load_policy_metrics(path: Path) -> dict[str, Any]:
+    """``eval/<agent>/<policy>/metrics.json``: the paper's tables and every decision's accuracy
+    for one policy (nested tables; the headline numbers are :class:`EvalSummary`'s)."""
+    data = renamed(read_json(path, "evaluation metrics"))
+    if not isinstance(data, dict):
+        raise DataError(f"evaluation metrics {str(path)!r} is damaged; delete it and rerun")
+    return data
+
+
+@dataclass(frozen=True, kw_only=True)
+class ImageSetManifest(JsonRecord):
+    """``images/manifest.json``, written last by ``generate_image_sets``: what was made and how
+    many poses had to be drawn again."""
+
+    WHAT = "image-set manifest"
+
+    class_names: list[str]
+    sets: list[str]
+    poses: int
+    size_px: int
+    view: str = "full"  # image sets made before the hand view have neither key
+    window_m: float | None = None
+    chunks: int
+    poses_per_chunk: int
+    seed: int
+    split_fractions: list[float]
+    #: poses drawn again: {"unreachable", "out_of_view", "occluded"}
+    resampled: dict[str, int]
+    seconds_this_call: float
+    workers: int
+
+    @property
+    def images_per_set(self) -> int:
+        return self.poses * len(self.class_names)
+
+
+@dataclass(frozen=True, kw_only=True)
+class ClassifierAccuracy(JsonRecord):
+    """What ``evaluate_classifiers`` returns and writes to ``classifiers/accuracy.json``: per
+    model and test set its accuracy (%), per-class accuracy, test-set size and the paper's
+    number."""
+
+    WHAT = "classifier accuracy"
+
+    preset: str
+    image_size_px: int
+    view: str = "full"  # runs made before the hand view have neither key
+    window_m: float | None = None
+    width: float
+    #: model -> test set -> {"accuracy", "per_class", "n_test", "paper"}
+    models: dict[str, dict[str, dict[str, Any]]]
+
+    def markdown(self) -> str:
+        """``classifiers/accuracy.md``: the paper's Table I with ours beside it."""
+        lines = [
+            f"Classifier accuracy (%) on the test sets, preset `{self.preset}` "
+            f"({self.image_size_px} px, {view_words(self.view, self.window_m)}, "
+            f"width x{self.width}); "
+            "paper (224 px, full frame, full width) in brackets.",
+            "",
+            "| model | object-only set (S_objects) | robot set (S_robot) |",
+            "|---|---|---|",
+        ]
+        for model, entry in self.models.items():
+            cells = []
+            for s in ("objects", "robot"):
+                e = entry.get(s)
+                cells.append(f"{e['accuracy']:.2f} ({e['paper']:.2f})" if e else "-")
+            lines.append(f"| {MODEL_LABELS[model]} | {cells[0]} | {cells[1]} |")
+        return "\n".join(lines) + "\n"
+
+
+@dataclass(frozen=True)
+class TrainingSummary(JsonRecord):
+    """What ``train`` returns and writes to ``training.json``."""
+
+    WHAT = "agent training summary"
+
+    agent: str
+    steps: int
+    seconds: float
+    steps_per_second_this_call: float
+    best_validation_mean_cdiff: float
+    final_validation_mean_cdiff: float
+    observation: str
+    mode: str
+    classifier: str
+    steps_per_episode: int
+    n_envs: int
+    vec_env: str
+
+
+@dataclass(frozen=True)
+class EvalSummary(JsonRecord):
+    """What ``evaluate_agent`` returns and writes to ``eval/<agent>/summary.json``: the setting,
+    each policy's headline numbers and the agent's paired differences to each baseline."""
+
+    WHAT = "evaluation summary"
+
+    @classmethod
+    def upgrade(cls, data: Any) -> Any:
+        return renamed(data)
+
+    agent: str
+    preset: str
+    mode: str
+    classifier: str
+    observation: str
+    episodes_per_object: int
+    steps: int
+    greedy_candidates: int
+    policies: dict[str, dict[str, Any]]
+    agent_minus_policy_fused: dict[str, dict[str, Any]]
