@@ -16,13 +16,20 @@ def make(fake_classifier, *overrides: str, preset: str = "tiny") -> NextBestView
     return NextBestViewEnv(load_config(preset, list(overrides)), classifier=fake_classifier)
 
 
-@pytest.mark.parametrize("observation", ["paper", "paper_code", "deployable"])
+@pytest.mark.parametrize("observation", ["paper", "paper_code", "deployable", "deployable+"])
 @pytest.mark.parametrize("mode", ["objects", "robot"])
 def test_gymnasium_and_sb3_checkers_pass_without_warnings(fake_classifier, observation, mode):
+    """``deployable+``: with the step features, the refusal-closest move and the fused reward."""
     from gymnasium.utils.env_checker import check_env as gym_check
     from stable_baselines3.common.env_checker import check_env as sb3_check
 
-    env = make(fake_classifier, f"env.observation={observation}", f"scene.mode={mode}")
+    extra = ["env.step_features=true", "env.unreachable=closest", "env.reward=fused_gain"]
+    env = make(
+        fake_classifier,
+        f"env.observation={observation.rstrip('+')}",
+        f"scene.mode={mode}",
+        *(extra if observation.endswith("+") else []),
+    )
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("error")
@@ -173,6 +180,89 @@ def test_reward_table(cdiff, first, in_view, reachable, expected):
     reward, terms = compute_reward(cdiff, first, in_view, reachable, cfg)
     assert reward == pytest.approx(expected)
     assert sum(terms.values()) == pytest.approx(reward)
+    fused = load_config("tiny", ["env.reward=fused_gain"]).env
+    gain, terms = compute_reward(cdiff, first, in_view, reachable, fused, fused_gain=0.3)
+    assert gain == pytest.approx(3.0 if expected >= -2.0 else expected)  # the first step counts
+    assert set(terms) == {"fused_gain", "out_of_view", "unreachable"}
+
+
+UNREACHABLE = [
+    1.0,
+    1.0,
+    1.0,
+    0.0,
+    -np.sqrt(0.5),
+    0.0,
+    np.sqrt(0.5),
+]  # approach axis back at the arm
+
+
+def test_step_features_change_what_a_refused_step_shows(fake_classifier):
+    """Without them a refused step repeats the observation exactly (so a deterministic policy
+    repeats its refused action); with them the agent sees the refusal, the pose it asked for and
+    the time left."""
+    for features in (False, True):
+        env = make(fake_classifier, "scene.mode=robot", f"env.step_features={features}")
+        obs0, info0 = env.reset(seed=0)
+        obs1, _, _, _, info1 = env.step(np.array(UNREACHABLE))
+        assert info1["refused"] and not info1["reachable"]
+        if not features:
+            assert np.array_equal(obs0, obs1) and obs0.shape == (8,)
+            continue
+        assert obs0.shape == (8 + 9,) and env.observation_space.contains(obs1)
+        flag, commanded, left = obs1[8], obs1[9:16], obs1[16]
+        assert obs0[8] == 0.0 and flag == 1.0
+        assert np.allclose(
+            obs0[9:16],
+            np.concatenate(
+                [env.box.normalise(info0["commanded_pose"][:3]), info0["commanded_pose"][3:]]
+            ),
+            atol=1e-6,
+        )
+        assert np.allclose(commanded[:3], env.box.normalise(info1["commanded_pose"][:3]), atol=1e-6)
+        assert np.allclose(commanded[:3], 1.0, atol=1e-6)  # the far corner that was asked for
+        assert obs0[16] == 1.0 and left == pytest.approx(1 - 1 / env.cfg.env.steps_per_episode)
+        assert np.array_equal(obs1[:8], obs0[:8])  # the pose and C_diff are those of the old view
+        env.close()
+
+
+def test_unreachable_closest_moves_to_the_closest_pose_and_counts_its_view(fake_classifier):
+    env = make(fake_classifier, "scene.mode=robot", "env.unreachable=closest")
+    _, info0 = env.reset(seed=0)
+    before = env.render()
+    _, r, _, _, info = env.step(np.array(UNREACHABLE))
+    assert not info["reachable"] and not info["refused"]
+    assert info["position_error_m"] > 0.05  # the miss is reported
+    assert not np.array_equal(info["achieved_pose"], info0["achieved_pose"])  # the arm moved
+    assert not np.array_equal(env.render(), before)  # and the view is the one from there
+    assert info["reward_terms"]["unreachable"] == 0.0 and r != env.cfg.env.unreachable_penalty
+    assert env.look_ahead(np.array(UNREACHABLE)).reachable  # no step is refused
+    env.close()
+
+
+def test_fused_gain_rewards_add_up_to_what_the_episode_gained(fake_classifier):
+    from nbv.classifier.metrics import confidence_difference
+
+    env = make(
+        fake_classifier,
+        "scene.mode=objects",
+        "env.reward=fused_gain",
+        "env.observation=deployable",
+        "env.out_of_view_penalty=0",
+    )
+    rng = np.random.default_rng(3)
+    for episode in range(3):
+        _, info = env.reset(seed=episode)
+        start = confidence_difference(info["fused_probabilities"], info["true_class"])
+        total, gains = 0.0, []
+        for _ in range(env.cfg.env.steps_per_episode):
+            _, r, _, _, info = env.step(rng.uniform(-1, 1, 7))
+            total += r
+            gains.append(r)
+        end = confidence_difference(info["fused_probabilities"], info["true_class"])
+        assert total == pytest.approx(env.cfg.env.reward_scale * (end - start), abs=1e-4)
+        assert any(abs(g) > 1e-6 for g in gains)
+    env.close()
 
 
 def test_delta_actions_move_relative(fake_classifier):

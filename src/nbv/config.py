@@ -241,6 +241,24 @@ class EnvConfig:
         "deployable = pose + class probabilities (no ground truth)",
     )
     fuse_probabilities: bool = _f(False, "deployable: observe probabilities fused over the episode")
+    step_features: bool = _f(
+        False,
+        "add to the observation what the last step did: 1 if the arm did not reach the "
+        "commanded pose (refused, or missed with unreachable=closest), that commanded pose, and "
+        "the fraction of the episode left (a time feature); off = the paper's observation",
+    )
+    unreachable: Literal["refuse", "closest"] = _f(
+        "refuse",
+        "a pose the arm cannot reach: refuse = the arm stays, the view is unchanged and the "
+        "reward is unreachable_penalty; closest = the arm goes to the closest pose its IK "
+        "reaches (the released code) and the view there counts, the miss is in info",
+    )
+    reward: Literal["cdiff", "fused_gain"] = _f(
+        "cdiff",
+        "cdiff = the paper's reward_scale x C_diff of the new view; fused_gain = reward_scale x "
+        "the change of C_diff of the probabilities fused over the episode's new views (what "
+        "the view adds to a deployable decision). Both use the label in simulation only",
+    )
     action_mode: Literal["absolute", "delta"] = _f("absolute", "absolute target pose or a delta")
     delta_position_m: float = _f(0.05, "delta mode: largest position change per step", lo=0.0)
     delta_rotation_deg: float = _f(45.0, "delta mode: largest rotation per step", lo=0.0)

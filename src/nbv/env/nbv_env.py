@@ -22,7 +22,7 @@ from nbv.sim.scene import PoseResult, Scene, SceneState, View
 class Preview(NamedTuple):
     """What :meth:`NextBestViewEnv.look_ahead` saw for one action."""
 
-    reachable: bool
+    reachable: bool  # False: the step would be refused (with unreachable=closest: never)
     in_view: bool
     probabilities: np.ndarray | None  # None: the pose would be refused (no new view)
     achieved_pose: np.ndarray
@@ -35,18 +35,30 @@ class ProbabilityModel(Protocol):
 
 
 def compute_reward(
-    cdiff: float, first_step: bool, in_view: bool, reachable: bool, cfg: Any
+    cdiff: float,
+    first_step: bool,
+    in_view: bool,
+    moved: bool,
+    cfg: Any,
+    fused_gain: float = 0.0,
 ) -> tuple[float, dict[str, float]]:
     """Reward and its terms (paper: r = C_diff(O_target) in [-1, 1]; released code: x10, 0 on an
     episode's first step, -10 when the object is not fully in view).
 
+    ``moved``: False when the pose was refused (the arm stayed). ``env.reward: fused_gain``
+    rewards ``fused_gain``, the change of C_diff of the fused probabilities this step made, in
+    place of the view's own C_diff (``first_step_reward`` applies to ``cdiff`` only: over an
+    episode the gains add up to the fused C_diff at its end minus the start view's).
+
     Returns ``(reward, terms)``; the terms go into ``info["reward_terms"]``.
     """
-    terms = {"cdiff": 0.0, "out_of_view": 0.0, "unreachable": 0.0}
-    if not reachable:
+    terms = {cfg.reward: 0.0, "out_of_view": 0.0, "unreachable": 0.0}
+    if not moved:
         terms["unreachable"] = float(cfg.unreachable_penalty)
     elif not in_view:
         terms["out_of_view"] = float(cfg.out_of_view_penalty)
+    elif cfg.reward == "fused_gain":
+        terms["fused_gain"] = float(cfg.reward_scale) * float(fused_gain)
     elif not (first_step and cfg.first_step_reward == "zero"):
         terms["cdiff"] = float(cfg.reward_scale) * float(cdiff)
     return float(sum(terms.values())), terms
@@ -75,18 +87,25 @@ class NextBestViewEnv(gym.Env):
     [-2, 2]; quaternion) followed by: ``paper`` - C_diff (1; needs the true label);
     ``paper_code`` - C_diff and the true class one-hot (as the released code); ``deployable`` -
     the class probabilities (n; no ground truth), fused over the episode's new views (the start
-    view and each reached, in-view step's) if ``fuse_probabilities``.
+    view and each reached, in-view step's) if ``fuse_probabilities``. With ``step_features``, 9
+    more: 1 if the last step did not reach its commanded pose (refused, or missed with
+    ``unreachable: closest``), that commanded pose (position scaled as above, quaternion), and
+    the fraction of the episode left; so a refused step changes what the agent sees.
 
     ## Rewards
     ``reward_scale * C_diff`` (default 10, range [-10, 10]); ``out_of_view_penalty`` (default -10)
-    when the image border cuts the object; ``unreachable_penalty`` when the arm cannot reach the
-    pose; 0 on an episode's first step when ``first_step_reward == "zero"`` (released code).
-    The terms are in ``info["reward_terms"]``.
+    when the image border cuts the object; ``unreachable_penalty`` when the pose is refused; 0 on
+    an episode's first step when ``first_step_reward == "zero"`` (released code). With
+    ``reward: fused_gain``: ``reward_scale`` times the change of the fused probabilities' C_diff
+    (what the view adds to the episode's decision). The label enters the reward only, never the
+    deployable observation. The terms are in ``info["reward_terms"]``.
 
     ## Info
     Per step: the probabilities of the current view (and fused), the label-based C_diff and
-    true-class confidence, the commanded and achieved pose, ``reachable`` (False: refused, the
-    view is unchanged), ``in_view``, ``new_view`` (this step brought a new view that was fused:
+    true-class confidence, the commanded and achieved pose, ``reachable`` (the arm reached the
+    commanded pose), ``refused`` (it did not move: the view is unchanged; with ``unreachable:
+    closest`` never, the arm goes to the closest pose and the miss is in
+    ``position_error_m``/``orientation_error_deg``), ``in_view``, ``new_view`` (this step brought a new view that was fused:
     reached, in view, and not from the pose of a view fused before),
     and the episode's ``renders`` and ``classifier_calls`` so far (:meth:`look_ahead` included).
 
@@ -128,14 +147,19 @@ class NextBestViewEnv(gym.Env):
         extra = {"paper": 1, "paper_code": 1 + self.n_classes, "deployable": self.n_classes}[
             e.observation
         ]
+        # step features: missed/refused flag, commanded position and quaternion, time left
+        step_lo, step_hi = [0.0, *[-2.0] * 3, *[-1.0] * 4, 0.0], [1.0, *[2.0] * 3, *[1.0] * 5]
         low = np.concatenate(
             [
                 np.full(3, -2.0),
                 np.full(4, -1.0),
                 np.full(extra, -1.0 if e.observation != "deployable" else 0.0),
+                step_lo if e.step_features else [],
             ]
         )
-        high = np.concatenate([np.full(3, 2.0), np.ones(4), np.ones(extra)])
+        high = np.concatenate(
+            [np.full(3, 2.0), np.ones(4), np.ones(extra), step_hi if e.step_features else []]
+        )
         self.observation_space = spaces.Box(
             low.astype(np.float32), high.astype(np.float32), dtype=np.float32
         )
@@ -185,14 +209,19 @@ class NextBestViewEnv(gym.Env):
 
     # ------------------------------------------------------------------ observe
     def _move(self, pose: np.ndarray) -> PoseResult:
-        """A step's move: from the current joints, ``env.step_ik_restarts`` random restarts, and a
-        pose the arm cannot reach is refused (the arm stays where it is)."""
+        """A step's move: from the current joints, ``env.step_ik_restarts`` random restarts; a
+        pose the arm cannot reach is refused (the arm stays where it is), or with
+        ``env.unreachable: closest`` the arm goes to the closest pose the IK found."""
         return self.scene.move_to(
             pose,
             warm_start=True,
-            refuse_unreachable=True,
+            refuse_unreachable=self.cfg.env.unreachable == "refuse",
             restarts=self.cfg.env.step_ik_restarts,
         )
+
+    def _moved(self, result: PoseResult) -> bool:
+        """Whether a step's move brought the arm somewhere new (False: refused)."""
+        return result.reachable or self.cfg.env.unreachable == "closest"
 
     def _observe(self, result: PoseResult) -> View:
         visibility = self.cfg.env.visible_fraction
@@ -218,7 +247,7 @@ class NextBestViewEnv(gym.Env):
         try:
             result = self._move(self.action_to_pose(a))
             view, probs = None, None
-            if result.reachable:
+            if self._moved(result):
                 view = self._observe(result)
                 probs = np.asarray(
                     self.classifier.predict_proba(view.image[None])[0], dtype=np.float64
@@ -229,7 +258,10 @@ class NextBestViewEnv(gym.Env):
             self.scene.restore(before)
         self._previews[a.tobytes()] = (result, view, after, probs)
         return Preview(
-            result.reachable, bool(view is not None and view.in_view), probs, result.achieved.copy()
+            self._moved(result),
+            bool(view is not None and view.in_view),
+            probs,
+            result.achieved.copy(),
         )
 
     def _classified(self, probs: np.ndarray | None) -> None:
@@ -287,6 +319,14 @@ class NextBestViewEnv(gym.Env):
             extra = [self.cdiff, *np.eye(self.n_classes)[self._object]]
         else:
             extra = list(self._fused if e.fuse_probabilities else self._probs)
+        if e.step_features:
+            commanded = self._view.pose.commanded
+            extra += [
+                0.0 if self._view.pose.reachable else 1.0,
+                *self.box.normalise(commanded[:3]),
+                *commanded[3:7],
+                1.0 - self._steps / e.steps_per_episode,
+            ]
         return np.concatenate([pos, pose[3:7], extra]).astype(np.float32)
 
     def _get_info(self) -> dict[str, Any]:
@@ -304,6 +344,7 @@ class NextBestViewEnv(gym.Env):
             "position_error_m": v.pose.position_error_m,
             "orientation_error_deg": v.pose.orientation_error_deg,
             "reachable": v.pose.reachable,
+            "refused": not self._moved(v.pose),
             "in_view": v.in_view,
             "step": self._steps,
             "new_view": self._new_view,
@@ -415,7 +456,7 @@ class NextBestViewEnv(gym.Env):
         self._previews.clear()  # the arm moves: every other preview is stale
         if previewed is None:
             result = self._move(self.action_to_pose(a))
-            view = self._observe(result) if result.reachable else None
+            view = self._observe(result) if self._moved(result) else None
             self._preview_probs = None
         else:
             result, view, state, self._preview_probs = previewed
@@ -442,13 +483,15 @@ class NextBestViewEnv(gym.Env):
             )
         self._expect("step")
         assert self._view is not None
+        fused_before = confidence_difference(self._fused, self._object)
         self._classified(probs)
         reward, terms = compute_reward(
             self.cdiff,
             self._steps == 1,
             self._view.in_view,
-            self._view.pose.reachable,
+            self._moved(self._view.pose),
             self.cfg.env,
+            fused_gain=float(confidence_difference(self._fused, self._object) - fused_before),
         )
         e = self.cfg.env
         terminated = (

@@ -1,0 +1,159 @@
+"""Dev tool: what the refusal handling, the step features and the reward do to a deployable
+robot-mode agent (issue 15), each variant trained and evaluated the same way.
+
+Every variant is its own run folder under --root, made from --preset with the variant's
+``--set`` overrides on top, with the classifiers of --source copied in (so all variants see the
+same M_pre(S_robot) and only the agent differs). In each it trains ``agent5-deployable`` (robot
+mode, M_pre(S_robot), 10 steps per episode, the label-free observation) from scratch, that is
+without agent 4's weights, for --steps steps, and evaluates it beside random views and the
+fixed sweep on the run's saved start poses (``nbv evaluate``; the paired interval is the
+agent minus each baseline over the same start poses).
+
+  OMP_NUM_THREADS=1 .venv/bin/python tools/agent_variants.py --source runs/standard \\
+      --root runs/variants --steps 20000
+
+Resumable: a variant whose training or evaluation is done is not redone (the stages resume).
+Writes results.json and results.md under --root.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "src"))
+
+#: name -> the --set overrides it adds to the preset
+VARIANTS: dict[str, list[str]] = {
+    "paper": [],  # the preset's deployable agent: refuse, no step features, per-view C_diff
+    "features": ["env.step_features=true"],
+    "closest": ["env.unreachable=closest"],
+    "fused": ["env.reward=fused_gain", "env.fuse_probabilities=true"],
+    "features+fused": [
+        "env.step_features=true",
+        "env.reward=fused_gain",
+        "env.fuse_probabilities=true",
+    ],
+}
+
+AGENT = "agent5-deployable"
+
+
+def run_variant(
+    name: str, source: Path, root: Path, preset: str, steps: int, seed: int, episodes: int
+) -> dict[str, object]:
+    from nbv.agent.sac import train
+    from nbv.config import with_overrides
+    from nbv.results import EvalSummary, TrainingSummary
+    from nbv.run import RunLayout, open_run
+    from nbv.study import agent_config, evaluate_agent
+
+    sets = [
+        *VARIANTS[name],
+        f"seed={seed}",
+        f"agent.total_steps={steps}",
+        f"eval.episodes_per_object={episodes}",
+        "eval.policies=[agent, random, sweep]",
+    ]
+    run, cfg = open_run(root / name, preset if not (root / name).exists() else None, sets)
+    layout = RunLayout(run)
+    if not layout.classifiers.exists():
+        shutil.copytree(RunLayout(source).classifiers, layout.classifiers)
+    agent, acfg = agent_config(cfg, AGENT)
+    acfg = with_overrides(acfg, "agent.init_from=")  # from scratch: every variant alike
+    files = layout.agent(agent)
+    t0 = time.perf_counter()
+    training = (
+        TrainingSummary.load(files.training) if files.training.exists() else train(acfg, run, agent)
+    )
+    summary = (
+        EvalSummary.load(layout.evaluation(agent).summary)
+        if layout.evaluation(agent).summary.exists()
+        else evaluate_agent(cfg, run, AGENT)
+    )
+    return {
+        "variant": name,
+        "sets": VARIANTS[name],
+        "steps": training.steps,
+        "steps_per_second": training.steps_per_second_this_call,
+        "best_validation": training.best_validation_mean_cdiff,
+        "final_validation": training.final_validation_mean_cdiff,
+        "policies": {
+            p: {
+                "fused": h["accuracy_fused"],
+                "ci95": h["accuracy_fused_ci95"],
+                "most_confident": h["accuracy_most_confident"],
+                "new_views": h["new_views_per_episode"],
+                "refused": h["refused_actions"],
+            }
+            for p, h in summary.policies.items()
+        },
+        "agent_minus": summary.agent_minus_policy_fused,
+        "seconds_this_call": round(time.perf_counter() - t0, 1),
+    }
+
+
+def markdown(results: list[dict]) -> str:
+    lines = [
+        "| variant | --set | steps | steps/s | validation best / final | agent fused % [95 % CI] "
+        "| random | sweep | agent - random [95 % CI] | agent - sweep | new views (agent / random) "
+        "| refused % (agent / random) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+
+    def diff(d: dict | None) -> str:
+        if not d:
+            return "-"
+        lo, hi = d["ci95"]
+        return f"{100 * d['difference']:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}]"
+
+    for r in results:
+        p = r["policies"]
+        a, rnd, sw = p["agent"], p["random"], p["sweep"]
+        lines.append(
+            f"| {r['variant']} | {' '.join(r['sets']) or '(preset)'} | {r['steps']} | "
+            f"{r['steps_per_second']} | {r['best_validation']:+.3f} / {r['final_validation']:+.3f} | "
+            f"{100 * a['fused']:.1f} [{100 * a['ci95'][0]:.0f}, {100 * a['ci95'][1]:.0f}] | "
+            f"{100 * rnd['fused']:.1f} | {100 * sw['fused']:.1f} | "
+            f"{diff(r['agent_minus'].get('random'))} | {diff(r['agent_minus'].get('sweep'))} | "
+            f"{a['new_views']:.1f} / {rnd['new_views']:.1f} | "
+            f"{100 * a['refused']:.0f} / {100 * rnd['refused']:.0f} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--source", type=Path, required=True, help="a run with trained classifiers")
+    ap.add_argument("--root", type=Path, default=ROOT / "runs" / "variants")
+    ap.add_argument("--preset", default="standard", help="the variants' preset (as --source's)")
+    ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    ap.add_argument("--steps", type=int, default=20000)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--episodes", type=int, default=10, help="evaluation starts per object")
+    args = ap.parse_args()
+    args.root.mkdir(parents=True, exist_ok=True)
+    out = args.root / "results.json"
+    results = json.loads(out.read_text()) if out.exists() else []
+    for name in args.variants:
+        if any(r["variant"] == name for r in results):
+            continue
+        print(f"== {name}", flush=True)
+        results.append(
+            run_variant(
+                name, args.source, args.root, args.preset, args.steps, args.seed, args.episodes
+            )
+        )
+        out.write_text(json.dumps(results, indent=1))
+        (args.root / "results.md").write_text(markdown(results))
+    print(markdown(results))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
