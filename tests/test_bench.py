@@ -29,6 +29,9 @@ def test_bench_quick_mode_produces_every_figure(tmp_path: Path):
         "env_steps_per_s_robot_2env_reachable",
         "sac_updates_per_s",
         "training_steps_per_s_objects",
+        "training_steps_per_s_robot_1env",
+        "training_steps_per_s_robot_2env_subprocess",
+        "training_steps_per_s_robot_2env_batched",
         "classifier_training_images_per_s",
         "generation_images_per_s_1worker",
         "generation_images_per_s_2workers",
@@ -59,6 +62,9 @@ def test_targets_pass_and_fail_as_the_ratios_say():
         "env_steps_per_s_robot_2env_reachable": 170.0,
         "generation_images_per_s_1worker": 100.0,
         "generation_images_per_s_2workers": 190.0,
+        "training_steps_per_s_robot_1env": 64.0,
+        "training_steps_per_s_robot_2env_subprocess": 90.0,
+        "training_steps_per_s_robot_2env_batched": 80.0,
     }
     t = targets(r, cfg)
     assert t["env_step_over_parts"]["value"] == 6.0 / 5.0 and t["env_step_over_parts"]["pass"]
@@ -67,6 +73,10 @@ def test_targets_pass_and_fail_as_the_ratios_say():
     assert not t["env_speedup_over_reference_reachable"]["pass"]  # 16.7x
     assert t["two_envs_over_one_reachable"]["pass"]  # 1.7x
     assert t["two_workers_over_one"]["pass"]  # 1.9x
+    assert t["training_two_envs_over_one"]["value"] == 90.0 / 64.0
+    assert not t["training_two_envs_over_one"]["pass"]  # 1.41x: the better of the two kinds
+    r["training_steps_per_s_robot_2env_batched"] = 100.0
+    assert targets(r, cfg)["training_two_envs_over_one"]["pass"]  # 1.56x
 
 
 def test_agreement_target_is_about_the_inference_mode_in_use():
@@ -84,6 +94,9 @@ def test_agreement_target_is_about_the_inference_mode_in_use():
         "reference_steps_per_s": 1.0,
         "generation_images_per_s_1worker": 1.0,
         "generation_images_per_s_2workers": 1.0,
+        "training_steps_per_s_robot_1env": 1.0,
+        "training_steps_per_s_robot_2env_subprocess": 1.0,
+        "training_steps_per_s_robot_2env_batched": 1.0,
         "agreement_fp32_vs_reference": 1.0,
         "agreement_bf16_vs_reference": 0.98,
     }

@@ -80,6 +80,13 @@ def test_agent_evaluation_and_report(tiny_run: Path, capsys):
     # validation starts: one list per scene mode, shared by every agent of that mode
     assert (tiny_run / "agents" / "val_starts_objects.npz").exists()
     assert not list((tiny_run / "agents" / "agent4").glob("*starts*"))
+    # random views on the same validation starts: the curve's reference line
+    random_level = json.loads(
+        (tiny_run / "agents" / "agent4" / "validation_random.json").read_text()
+    )
+    assert len(random_level["per_object"]) == 3
+    assert random_level["mean_cdiff"] == pytest.approx(np.mean(random_level["per_object"]))
+    assert -1.0 <= random_level["mean_cdiff"] <= 1.0
 
     assert main(["evaluate", "--agent", "agent4", "--run", run]) == 0
     out = capsys.readouterr().out

@@ -143,6 +143,11 @@ class AgentFiles:
         return self.dir / "validation.csv"
 
     @property
+    def validation_random(self) -> Path:
+        """Random views' validation on the same starts: the reference line of the curve."""
+        return self.dir / "validation_random.json"
+
+    @property
     def training(self) -> Path:
         return self.dir / "training.json"
 

@@ -104,6 +104,26 @@ def run_validation(
     return float(means.mean()), means
 
 
+def _validate_random_views(
+    cfg: ExperimentConfig, run: Path, starts: dict[str, np.ndarray], files: AgentFiles
+) -> None:
+    """The validation of random views (``random``, seeded from the config) on the agent's
+    validation starts, in an env of its own so the agent's validation is untouched: the level a
+    learned policy has to rise above, drawn on the validation curves."""
+    from nbv.env import NextBestViewEnv
+    from nbv.policies import BASELINES
+
+    env = NextBestViewEnv(cfg, run=run, threads=1)
+    try:
+        policy = BASELINES["random"](env, seed=cfg.seed + 104729)
+        mean, per_object = run_validation(policy, env, starts, cfg.agent.val_steps)
+    finally:
+        env.close()
+    atomic_write_json(
+        files.validation_random, {"mean_cdiff": mean, "per_object": per_object.tolist()}
+    )
+
+
 def train(
     cfg: ExperimentConfig, run: Path, name: str, log: Callable[[str], Any] = print
 ) -> TrainingSummary:
@@ -131,6 +151,8 @@ def train(
     # one list per scene mode: every agent of the mode is validated from the same starts
     starts = validation_starts(cfg, val_env.n_classes, layout.validation_starts(cfg.scene.mode))
     rows: list[dict[str, Any]] = state["validation"] if state else []
+    if not files.validation_random.exists() and cfg.env.action_mode == "absolute":
+        _validate_random_views(cfg, run, starts, files)
     model = _load_or_create(cfg, files, vec, val_env.n_classes, state, init, log)
     t_start, steps_at_start = time.perf_counter(), model.num_timesteps
     seconds_before = float(state["seconds"]) if state else 0.0

@@ -367,30 +367,47 @@ def bench_classifier_training(cfg: ExperimentConfig, images: int) -> float:
     return 2 * images / res.seconds
 
 
-def bench_training_loop(cfg: ExperimentConfig, steps: int, run: Path | None) -> float:
-    """SAC training steps/s end to end (env + updates) in objects mode, one env."""
+def bench_training_loop(
+    cfg: ExperimentConfig,
+    steps: int,
+    run: Path | None,
+    mode: str = "objects",
+    n_envs: int = 1,
+    kind: str = "subprocess",
+) -> float:
+    """SAC training env steps/s end to end (env steps + updates), with the paper's one gradient
+    update per env step: ``n_envs`` envs (``kind`` subprocess or batched, as ``agent.n_envs`` /
+    ``agent.vec_env``) and ``gradient_steps = n_envs`` per call, so the envs step at once while
+    the updates stay one per step."""
     import torch
     from stable_baselines3 import SAC
 
+    from nbv.env.factory import make_vec_env
+
     torch.set_num_threads(1)
-    env = _one_env(with_overrides(cfg, "scene.mode=objects"), run)
+    ecfg = with_overrides(cfg, f"scene.mode={mode}")
+    vec = make_vec_env(
+        ecfg, run, 0, n=n_envs, kind=kind, classifier=_bench_classifier(ecfg, run), monitor=False
+    )
     try:
         a = cfg.agent
         model = SAC(
             "MlpPolicy",
-            env,
+            vec,
             batch_size=a.batch_size,
             learning_starts=50,
+            gradient_steps=n_envs,
             policy_kwargs={"net_arch": list(a.net_arch)},
             device="cpu",
             seed=0,
         )
         model.learn(60)
         t = time.perf_counter()
+        done = model.num_timesteps
         model.learn(steps, reset_num_timesteps=False)
-        return steps / (time.perf_counter() - t)
+        return (model.num_timesteps - done) / (time.perf_counter() - t)
     finally:
-        env.close()
+        vec.close()
 
 
 def bench_endurance(cfg: ExperimentConfig, steps: int, run: Path | None) -> dict[str, Any]:
@@ -481,6 +498,12 @@ def run_bench(
     result.update(bench_sac(cfg, 20 if quick else 300))
     log("bench: SAC training loop")
     result["training_steps_per_s_objects"] = bench_training_loop(cfg, 40 if quick else 500, run)
+    train_steps = 40 if quick else 1000
+    result["training_steps_per_s_robot_1env"] = bench_training_loop(cfg, train_steps, run, "robot")
+    for kind in ("subprocess", "batched"):
+        result[f"training_steps_per_s_robot_2env_{kind}"] = bench_training_loop(
+            cfg, train_steps, run, "robot", 2, kind
+        )
     log("bench: classifier training")
     result["classifier_training_images_per_s"] = bench_classifier_training(
         cfg, 64 if quick else 512
@@ -539,6 +562,17 @@ def targets(r: dict[str, Any], cfg: ExperimentConfig) -> dict[str, Any]:
             / r["env_steps_per_s_robot_1env_reachable"],
             "target": ">= 1.6",
             "about": "2 subprocess envs, reachable actions",
+        },
+        # issue 15: robot-mode SAC at >= 100 steps/s on a 2-core machine, where one env and its
+        # updates in series gave ~64: two envs step at once while the updates stay one per step
+        "training_two_envs_over_one": {
+            "value": max(
+                r["training_steps_per_s_robot_2env_subprocess"],
+                r["training_steps_per_s_robot_2env_batched"],
+            )
+            / r["training_steps_per_s_robot_1env"],
+            "target": ">= 1.5",
+            "about": "robot-mode SAC training steps/s, 2 envs + 2 updates per call over 1 env",
         },
         "two_workers_over_one": {
             "value": r["generation_images_per_s_2workers"] / r["generation_images_per_s_1worker"],

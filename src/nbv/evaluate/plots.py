@@ -86,27 +86,36 @@ def umap_embedding(
 
 def validation_curves(run: Path) -> Path | None:
     """Validation mean confidence difference vs training steps for every agent of a run (as the
-    paper's figure); written to ``agents/validation.png``."""
+    paper's figure), shaded one standard error over the validation objects, with each agent's
+    random-views level on the same starts (dashed) and zero; written to ``agents/validation.png``."""
     import csv
 
+    from nbv.io import read_json
     from nbv.run import RunLayout
 
     layout = RunLayout(run)
-    files = [a.validation for a in layout.all_agents() if a.validation.exists()]
-    if not files:
+    agents = [a for a in layout.all_agents() if a.validation.exists()]
+    if not agents:
         return None
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6, 3.5))
-    for f in files:
-        with f.open() as fh:
+    ax.axhline(0.0, color="0.4", lw=0.8)
+    for files in agents:
+        with files.validation.open() as fh:
             rows = list(csv.DictReader(fh))
-        ax.plot(
-            [int(r["step"]) for r in rows],
-            [float(r["mean_cdiff"]) for r in rows],
-            marker="o",
-            ms=3,
-            label=f.parent.name,
+        steps = [int(r["step"]) for r in rows]
+        mean = np.array([float(r["mean_cdiff"]) for r in rows])
+        per_object = np.array(
+            [[float(v) for k, v in r.items() if k.startswith("cdiff_")] for r in rows]
         )
+        (line,) = ax.plot(steps, mean, marker="o", ms=3, label=files.dir.name)
+        if per_object.shape[1] > 1:
+            se = per_object.std(axis=1, ddof=1) / np.sqrt(per_object.shape[1])
+            ax.fill_between(steps, mean - se, mean + se, color=line.get_color(), alpha=0.15, lw=0)
+        if files.validation_random.exists():
+            level = float(read_json(files.validation_random, "random validation")["mean_cdiff"])
+            ax.axhline(level, color=line.get_color(), ls="--", lw=1)
+    ax.plot([], [], color="0.3", ls="--", lw=1, label="random views (same starts)")
     ax.set_xlabel("training steps")
     ax.set_ylabel("validation mean C_diff")
     ax.grid(alpha=0.3)
