@@ -229,12 +229,12 @@ def test_step_features_change_what_a_refused_step_shows(fake_classifier):
 def test_unreachable_closest_moves_to_the_closest_pose_and_counts_its_view(fake_classifier):
     env = make(fake_classifier, "scene.mode=robot", "env.unreachable=closest")
     _, info0 = env.reset(seed=0)
-    before = env.render()
+    before = env.view_image
     _, r, _, _, info = env.step(np.array(UNREACHABLE))
     assert not info["reachable"] and not info["refused"]
     assert info["position_error_m"] > 0.05  # the miss is reported
     assert not np.array_equal(info["achieved_pose"], info0["achieved_pose"])  # the arm moved
-    assert not np.array_equal(env.render(), before)  # and the view is the one from there
+    assert not np.array_equal(env.view_image, before)  # and the view is the one from there
     assert info["reward_terms"]["unreachable"] == 0.0 and r != env.cfg.env.unreachable_penalty
     assert env.look_ahead(np.array(UNREACHABLE)).reachable  # no step is refused
     env.close()
@@ -278,12 +278,12 @@ def test_a_refused_pose_leaves_the_arm_and_the_view_unchanged(fake_classifier):
 
     env = make(fake_classifier, "scene.mode=robot")
     _, info0 = env.reset(seed=0)
-    before = env.render()
+    before = env.view_image
     q = axis_angle_to_quat(np.array([0.0, 1.0, 0.0]), -np.pi / 2)  # approach axis back at the robot
     _, _, _, _, info = env.step(np.concatenate([[1.0, 1.0, 1.0], q]))
     assert not info["reachable"]
     assert np.array_equal(info["achieved_pose"], info0["achieved_pose"])
-    assert np.array_equal(env.render(), before)
+    assert np.array_equal(env.view_image, before)
     assert np.array_equal(info["probabilities"], info0["probabilities"])
     assert info["position_error_m"] > 0.05
     env.close()

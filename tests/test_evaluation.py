@@ -91,7 +91,7 @@ def test_a_step_after_look_ahead_executes_the_scored_solution(robot_env, fake_cl
         np.testing.assert_allclose(info["achieved_pose"], seen.achieved_pose, atol=1e-12)
         np.testing.assert_allclose(info["probabilities"], seen.probabilities, atol=1e-6)
         # and what the env shows is what the simulator now holds
-        np.testing.assert_array_equal(env.render(), env.scene.render())
+        np.testing.assert_array_equal(env.view_image, env.scene.render())
 
 
 @pytest.mark.parametrize("name", ["greedy", "oracle"])

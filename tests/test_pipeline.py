@@ -428,7 +428,9 @@ def test_batched_vec_env_matches_subprocess_envs_and_trains(tiny_run: Path):
     cfg = with_overrides(
         load_config(str(tiny_run / "config.yaml")), "agent.n_envs=2", "classifier.device=cpu"
     )
-    plain = SubprocVecEnv([make_env_fn(cfg, tiny_run, 7 + 1000 * i) for i in range(2)], "spawn")
+    plain = SubprocVecEnv(
+        [make_env_fn(cfg, tiny_run, 7 + 1000 * i, index=i) for i in range(2)], "spawn"
+    )
     batched = make_vec_env(with_overrides(cfg, "agent.vec_env=batched"), tiny_run, 7)
     try:
         assert type(batched.venv).__name__ == "BatchedVecEnv"

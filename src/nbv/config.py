@@ -541,17 +541,19 @@ def _read_yaml(path: Path) -> dict[str, Any]:
 
 
 def _resolve_source(source: str) -> Path:
+    """A preset name is a preset (a run folder ``./quick`` does not shadow it); anything else is a
+    path only if it is a file, or ends in .yaml / .yml."""
     path = Path(source)
-    if path.suffix in (".yaml", ".yml") or path.exists():
-        if not path.exists():
+    preset = PRESET_DIR / f"{source}.yaml"
+    if path.suffix in (".yaml", ".yml") or (path.is_file() and not preset.is_file()):
+        if not path.is_file():
             raise ConfigError(f"config file {source!r}: no such file")
         return path
-    preset = PRESET_DIR / f"{source}.yaml"
-    if not preset.exists():
-        raise ConfigError(
-            f"config {source!r}: neither a file nor a preset (presets: {', '.join(preset_names())})"
-        )
-    return preset
+    if source in preset_names():
+        return preset
+    raise ConfigError(
+        f"config {source!r}: neither a YAML file nor a preset (presets: {', '.join(preset_names())})"
+    )
 
 
 def load_raw(source: str, _seen: tuple[str, ...] = ()) -> dict[str, Any]:
@@ -565,7 +567,7 @@ def load_raw(source: str, _seen: tuple[str, ...] = ()) -> dict[str, Any]:
         return data
     if not isinstance(parent, str):
         raise ConfigError(f"{path}: extends: invalid value {parent!r} (allowed: a preset or file)")
-    if not Path(parent).is_absolute() and (path.parent / parent).exists():
+    if not Path(parent).is_absolute() and (path.parent / parent).is_file():
         parent = str(path.parent / parent)
     return deep_merge(load_raw(parent, (*_seen, str(path.resolve()))), data)
 

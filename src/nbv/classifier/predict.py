@@ -172,6 +172,8 @@ class Predictor:
         # fp32 only: frozen graphs per input shape (C, H, W), made on first use
         self._graphs: dict[tuple[int, ...], Any] = {}
         self.n_classes = int(getattr(model, "n_classes", 0)) or None
+        #: the image size the model was trained at (None: not known)
+        self.image_size_px = int(getattr(model, "image_size_px", 0)) or None
         self.class_names: list[str] | None = list(class_names) if class_names is not None else None
 
     @classmethod

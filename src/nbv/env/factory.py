@@ -3,12 +3,107 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 from nbv.config import ExperimentConfig
 from nbv.errors import ConfigError, DataError
+
+
+def make_env(run: str | Path, agent: str | None = None, **kwargs: Any) -> Any:
+    """The env of a run (its own config) or, with ``agent``, the env that agent was trained in
+    (``agents/<agent>/config.yaml``: its scene mode, classifier, observation, image size);
+    ``kwargs`` go to :class:`~nbv.env.NextBestViewEnv` (``render_mode``, ``overrides``, ...)."""
+    from nbv.env import NextBestViewEnv
+
+    return NextBestViewEnv(run=run, agent=agent, **kwargs)
+
+
+def resolve_env_config(
+    config: ExperimentConfig | str | None,
+    run: str | Path | None,
+    agent: str | None,
+    overrides: Sequence[str] = (),
+) -> ExperimentConfig:
+    """The env's config: an agent's own (``agents/<agent>/config.yaml``: the env it was trained
+    in), else ``config``, else the run's ``config.yaml`` (as every CLI command), else ``quick``;
+    with ``overrides`` on top."""
+    from nbv.config import load_config, with_overrides
+    from nbv.run import RunLayout
+
+    if agent is not None:
+        if run is None:
+            raise ConfigError("env: agent= needs run=, the run folder the agent was trained in")
+        if config is not None:
+            raise ConfigError(
+                "env: give config= or agent=, not both (an agent's env is made with its own config)"
+            )
+        path = RunLayout(Path(run)).agent(agent).config
+        if not path.is_file():
+            raise ConfigError(
+                f"env: agent {agent!r} has no config in {str(run)!r} ({path} is missing): "
+                f"train it first (`nbv agent train --agent {agent} --run {run}`)"
+            )
+        return load_config(str(path), overrides)
+    if isinstance(config, ExperimentConfig):
+        return with_overrides(config, *overrides) if overrides else config
+    if config is None:
+        stored = RunLayout(Path(run)).config if run is not None else None
+        config = str(stored) if stored is not None and stored.is_file() else "quick"
+    return load_config(config, overrides)
+
+
+def check_classifier_fits(
+    cfg: ExperimentConfig,
+    classifier: Any,
+    object_names: Sequence[str],
+    run: str | Path | None,
+    given: Any,
+) -> None:
+    """Refuse a classifier trained on other images than the env makes: its image size (a
+    checkpoint stores it), its classes, and for the run's own classifier (``given`` None) the
+    view and window of the run's image sets."""
+    what = f"the classifier ({given})" if isinstance(given, (str, Path)) else "the classifier"
+    if given is None and run is not None:
+        what = f"the run's classifier {cfg.env.classifier!r}"
+    n = getattr(classifier, "n_classes", None)
+    if n is not None and n != len(object_names):
+        raise ConfigError(
+            f"scene.objects: {len(object_names)} objects, but {what} has {n} classes; use the "
+            "run's config (leave out config=, or agent=NAME) or a classifier of this object set"
+        )
+    names = getattr(classifier, "class_names", None)
+    if (
+        names
+        and not all(c.startswith("class_") for c in names)
+        and list(names) != list(object_names)
+    ):
+        raise ConfigError(
+            f"scene.objects: the objects {list(object_names)[:3]}... are not the classes of "
+            f"{what} ({list(names)[:3]}...)"
+        )
+    size = getattr(classifier, "image_size_px", None)
+    if size is not None and size != cfg.scene.camera.size_px:
+        raise ConfigError(
+            f"scene.camera.size_px: {cfg.scene.camera.size_px} px, but {what} was trained on "
+            f"{size} px images; use the run's config or set scene.camera.size_px={size}"
+        )
+    if given is None and run is not None:
+        from nbv.config import view_words
+        from nbv.results import ImageSetManifest
+        from nbv.run import RunLayout
+
+        path = RunLayout(Path(run)).manifest
+        if path.is_file():
+            m = ImageSetManifest.load(path)
+            cam = cfg.scene.camera
+            if (m.view, m.window_m) != (cam.view, cam.window_used_m):
+                raise ConfigError(
+                    f"scene.camera.view: the env renders the {view_words(cam.view, cam.window_used_m)}, "
+                    f"but {what} was trained on the {view_words(m.view, m.window_m)}; use the "
+                    "run's config"
+                )
 
 
 def load_classifier(
@@ -51,11 +146,13 @@ def make_env_fn(
     deferred: bool = False,
     classifier: Callable[[], Any] | None = None,
     monitor: bool = True,
+    index: int = 0,
 ) -> Callable[[], Any]:
     """A picklable factory for one environment (for SubprocVecEnv workers too), reset with
     ``seed``. Its classifier is the run's checkpoint, or what ``classifier()`` makes (a picklable
     factory, called in the worker); with ``deferred`` its classification is left to a
-    :class:`~nbv.env.BatchedVecEnv`. ``monitor``: wrapped in SB3's Monitor (episode statistics)."""
+    :class:`~nbv.env.BatchedVecEnv`. ``monitor``: wrapped in SB3's Monitor (episode statistics).
+    ``index``: the env's index in its vector (its object cycle starts that many objects on)."""
 
     def _init() -> Any:
         import torch
@@ -66,11 +163,13 @@ def make_env_fn(
         if threads > 0:
             torch.set_num_threads(threads)
         if deferred:
-            env = NextBestViewEnv(cfg, classifier=DeferredClassifier(), threads=threads)
+            env = NextBestViewEnv(
+                cfg, classifier=DeferredClassifier(), threads=threads, env_index=index
+            )
             env.begin_reset(seed=seed)  # seeds the env's generator; the vec env resets again
             return env
         model = classifier() if classifier is not None else None
-        env = NextBestViewEnv(cfg, run=run, classifier=model, threads=threads)
+        env = NextBestViewEnv(cfg, run=run, classifier=model, threads=threads, env_index=index)
         env.reset(seed=seed)
         return Monitor(env) if monitor else env
 
@@ -111,9 +210,12 @@ def make_vec_env(
     if n > 1 and kind == "batched":
         from nbv.env import BatchedVecEnv
 
-        fns = [make_env_fn(cfg, run, s, 1, deferred=True) for s in seeds]
+        fns = [make_env_fn(cfg, run, s, 1, deferred=True, index=i) for i, s in enumerate(seeds)]
         model = classifier() if classifier else load_classifier(cfg, None, run, threads=1)
         vec = BatchedVecEnv(fns, model)
         return VecMonitor(vec) if monitor else vec
-    fns = [make_env_fn(cfg, run, s, 1, classifier=classifier, monitor=monitor) for s in seeds]
+    fns = [
+        make_env_fn(cfg, run, s, 1, classifier=classifier, monitor=monitor, index=i)
+        for i, s in enumerate(seeds)
+    ]
     return SubprocVecEnv(fns, start_method="spawn") if n > 1 else DummyVecEnv(fns)

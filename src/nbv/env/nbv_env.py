@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, NamedTuple, Protocol
 
@@ -11,12 +13,25 @@ import numpy as np
 from gymnasium import spaces
 
 from nbv.classifier.metrics import confidence_difference, fuse_probabilities
-from nbv.config import ExperimentConfig, load_config
+from nbv.config import ExperimentConfig
 from nbv.env.action_box import ActionBox
-from nbv.env.factory import load_classifier
+from nbv.env.factory import check_classifier_fits, load_classifier, resolve_env_config
 from nbv.errors import ConfigError
 from nbv.geometry import normalize_quat, quat_angle_deg, quat_multiply, rotvec_to_quat
 from nbv.sim.scene import PoseResult, Scene, SceneState, View
+
+#: the constructor's arguments (the keys an RLlib env_config may have)
+_ARGUMENTS = (
+    "config",
+    "classifier",
+    "run",
+    "overrides",
+    "render_mode",
+    "threads",
+    "agent",
+    "render_size",
+    "env_index",
+)
 
 
 class Preview(NamedTuple):
@@ -119,29 +134,69 @@ class NextBestViewEnv(gym.Env):
     ``confidence_threshold > 0`` and the true-class confidence reaches it (the paper's stopping rule).
 
     ## Arguments
-    ``config``: an :class:`~nbv.config.ExperimentConfig`, a preset name or YAML path;
-    ``classifier``: a :class:`ProbabilityModel` or a checkpoint path (default: the run's
-    ``classifiers/<env.classifier>/best.pt``); ``run``: the run folder; ``overrides``: ``key=value``
-    strings applied to a preset.
+    ``config``: an :class:`~nbv.config.ExperimentConfig`, a preset name or YAML path (default:
+    the run's own ``config.yaml`` when ``run`` has one, else ``quick``); ``agent``: the name of
+    an agent of ``run``, whose own config (``agents/<agent>/config.yaml``) the env is then made
+    with, the env that agent was trained in; ``classifier``: a :class:`ProbabilityModel` or a
+    checkpoint path (default: the run's ``classifiers/<env.classifier>/best.pt``); ``run``: the
+    run folder; ``overrides``: ``key=value`` strings applied on top; ``render_size``: the side of
+    the ``rgb_array`` frame (px); ``env_index``: this env's index in a vector of envs (the
+    ascending and descending object cycles start ``env_index`` objects further on, so the envs
+    hold different objects). ``config`` may also be a dict of these arguments, as RLlib passes
+    its ``env_config`` (its worker and vector index give ``env_index``).
+
+    A classifier trained on other images is refused before any step: another image size
+    (checkpoints store theirs), another number or set of classes, or, for the run's own
+    classifier, another view or window than the run's image sets.
     """
 
-    metadata = {"render_modes": ["rgb_array"]}
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 2}
+    _spec: Any = None
 
     def __init__(
         self,
-        config: ExperimentConfig | str = "quick",
+        config: ExperimentConfig | str | Mapping[str, Any] | None = None,
         classifier: ProbabilityModel | str | Path | None = None,
         run: str | Path | None = None,
         overrides: tuple[str, ...] | list[str] = (),
         render_mode: str | None = None,
         threads: int = 0,
+        agent: str | None = None,
+        render_size: int = 480,
+        env_index: int = 0,
     ) -> None:
         super().__init__()
-        self.cfg = load_config(config, overrides) if isinstance(config, str) else config
+        if isinstance(config, Mapping):  # RLlib: cls(env_config)
+            args = dict(config)
+            index = 2**10 * int(getattr(config, "worker_index", 0)) + int(
+                getattr(config, "vector_index", 0)
+            )
+            unknown = sorted(set(args) - set(_ARGUMENTS))
+            if unknown:
+                raise ConfigError(
+                    f"env_config: unknown key(s) {', '.join(map(repr, unknown))} (allowed: "
+                    f"{', '.join(_ARGUMENTS)})"
+                )
+            args.setdefault("env_index", index)
+            self.__init__(**args)  # type: ignore[misc]
+            return
+        if render_mode not in (None, *self.metadata["render_modes"]):
+            raise ValueError(
+                f"render_mode: invalid value {render_mode!r} (allowed: None, "
+                f"{', '.join(self.metadata['render_modes'])})"
+            )
+        if render_size < 16:
+            raise ValueError(f"render_size: invalid value {render_size} (allowed: >= 16 px)")
+        self.cfg = resolve_env_config(config, run, agent, overrides)
         self.render_mode = render_mode
+        self.render_size = int(render_size)
+        self.env_index = int(env_index)
         self.classifier = load_classifier(self.cfg, classifier, run, threads)
         self.scene = Scene(self.cfg.scene)
         self.n_classes = self.scene.n_classes
+        check_classifier_fits(
+            self.cfg, self.classifier, self.scene.object_set.names, run, classifier
+        )
         e = self.cfg.env
         self.action_space = spaces.Box(-1.0, 1.0, shape=(7,), dtype=np.float32)
         extra = {"paper": 1, "paper_code": 1 + self.n_classes, "deployable": self.n_classes}[
@@ -301,6 +356,11 @@ class NextBestViewEnv(gym.Env):
         return None if image is None else self.classifier.predict_proba(image[None])[0]
 
     @property
+    def view_image(self) -> np.ndarray | None:
+        """The classifier's current view (H, W, 3) uint8: after a refused step, the old one."""
+        return None if self._view is None else self._view.image.copy()
+
+    @property
     def true_class(self) -> int:
         return self._object
 
@@ -356,12 +416,25 @@ class NextBestViewEnv(gym.Env):
         return info
 
     # ------------------------------------------------------------------ gym API
+    @property  # type: ignore[override]
+    def spec(self) -> Any:
+        """gymnasium's spec, with ``max_episode_steps`` = ``env.steps_per_episode``: the env ends
+        its episodes itself (truncated), so no TimeLimit wrapper is needed, but tools read it."""
+        return self._spec
+
+    @spec.setter
+    def spec(self, value: Any) -> None:
+        if value is not None and value.max_episode_steps is None:
+            value = dataclasses.replace(value, max_episode_steps=self.cfg.env.steps_per_episode)
+        self._spec = value
+
     def _next_object(self) -> int:
         order = self.cfg.env.object_order
+        k = self._episode + self.env_index
         if order == "ascending":
-            return self._episode % self.n_classes
+            return k % self.n_classes
         if order == "descending":
-            return self.n_classes - 1 - self._episode % self.n_classes
+            return self.n_classes - 1 - k % self.n_classes
         return int(self.np_random.integers(self.n_classes))
 
     def start_pose(self) -> np.ndarray:
@@ -509,7 +582,16 @@ class NextBestViewEnv(gym.Env):
         self._pending = ""
 
     def render(self) -> np.ndarray | None:  # type: ignore[override]
-        return None if self._view is None else self._view.image.copy()
+        """``render_mode="rgb_array"``: a ``render_size`` frame of the camera's whole field
+        (arm and object, whatever ``scene.camera.view``), with the classifier's view as an inset
+        (top left) and its probabilities as bars along the bottom (the predicted class dark,
+        the true one green). ``render_mode=None``: nothing (None), as gymnasium has it."""
+        if self.render_mode is None or self._view is None:
+            return None
+        from nbv.env.frame import compose_frame
+
+        scene = self.scene.camera.render_field(self.render_size)
+        return compose_frame(scene, self._view.image, self._probs, self._object)
 
     def close(self) -> None:
         self.scene.close()

@@ -131,6 +131,18 @@ class Camera:
         mask = np.asarray(seg, dtype=np.int32).reshape(size, size) if segmentation else None
         return Frame(rgb, mask)
 
+    def render_field(self, size_px: int) -> np.ndarray:
+        """The camera's whole field at ``size_px`` (RGB uint8), whatever the view: a picture for
+        people (videos), not for the classifier."""
+        saved = self.projection
+        self.projection = self.world.p.computeProjectionMatrixFOV(
+            self.fov_deg, 1.0, self.cfg.near_m, self.cfg.far_m
+        )
+        try:
+            return self.render(size_px=size_px).rgb
+        finally:
+            self.projection = saved
+
     def project(
         self, points_world: np.ndarray, window: Window | None = None
     ) -> tuple[np.ndarray, np.ndarray]:
