@@ -170,6 +170,30 @@ def test_a_damaged_stored_config_is_one_line_not_the_paper_defaults(tmp_path: Pa
         open_run(run)
 
 
+def test_a_config_stored_before_a_key_was_added_is_complete(tmp_path: Path):
+    """Run folders made before keys were added (config.ADDED_KEYS) still open, with the
+    defaults that give the earlier behaviour; any other lost key is still refused."""
+    import yaml
+
+    from nbv.config import ADDED_KEYS, to_dict
+
+    run, cfg = open_run(tmp_path / "r", "tiny")
+    data = yaml.safe_load((run / "config.yaml").read_text())
+    for key in ADDED_KEYS:
+        section, *rest = key.split(".")
+        node = data[section]
+        for part in rest[:-1]:
+            node = node[part]
+        del node[rest[-1]]
+    (run / "config.yaml").write_text(yaml.safe_dump(data))
+    assert open_run(run)[1] == cfg  # the tiny preset has the defaults of all of them
+    del data["env"]["observation"]
+    (run / "config.yaml").write_text(yaml.safe_dump(data))
+    with pytest.raises(ConfigError, match=r"no 'env.observation'"):
+        open_run(run)
+    assert {k.split(".")[0] for k in ADDED_KEYS} <= set(to_dict(cfg))
+
+
 def test_an_empty_yaml_file_is_refused(tmp_path: Path):
     (tmp_path / "empty.yaml").write_text("")
     with pytest.raises(ConfigError, match="is empty"):

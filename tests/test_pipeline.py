@@ -174,6 +174,21 @@ def test_agent_evaluation_and_report(tiny_run: Path, capsys):
     assert summary["policies"]["agent"]["deployable"]
     assert not summary["policies"]["greedy"]["deployable"]
 
+    # TensorBoard: validation per object, the hyperparameters, and the evaluation's numbers
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    tags: set[str] = set()
+    plugins: set[str] = set()
+    for events in (tiny_run / "agents" / "agent4-deployable" / "tensorboard").rglob("events.*"):
+        acc = EventAccumulator(str(events))
+        acc.Reload()
+        tags |= set(acc.Tags()["scalars"])
+        with contextlib.suppress(KeyError):  # the evaluation's file has no hyperparameters
+            plugins |= set(acc.PluginTagToContent("hparams"))
+    assert {"validation/mean_cdiff", "validation_per_object/cdiff_00"} <= tags
+    assert {"eval/accuracy_fused/agent", "eval/accuracy_fused/random"} <= tags
+    assert "eval/agent_minus_random_fused" in tags and plugins
+
     assert main(["report", "--run", run]) == 0
     assert (tiny_run / "agents" / "validation.png").exists()
     md = (tiny_run / "report.md").read_text()

@@ -478,14 +478,28 @@ def from_dict(cls: type, data: dict[str, Any] | None, prefix: str = "") -> Any:
     return cls(**kwargs)
 
 
+#: Keys added after run folders were first written. Each one's default is the behaviour of the
+#: versions before it, so a stored config without it is complete (and means what it meant).
+ADDED_KEYS = (
+    "scene.camera.view",
+    "scene.camera.window_m",
+    "env.step_features",
+    "env.unreachable",
+    "env.reward",
+)
+
+
 def missing_key(cls: type, data: Any, prefix: str = "") -> str | None:
-    """The first key of ``cls`` that ``data`` lacks (None: complete). A stored config must be
-    complete: a file cut short would otherwise get defaults (the paper's scale) for what it lost."""
+    """The first key of ``cls`` that ``data`` lacks (None: complete), keys of :data:`ADDED_KEYS`
+    apart. A stored config must be complete: a file cut short would otherwise get defaults (the
+    paper's scale) for what it lost."""
     if not isinstance(data, dict):
         return prefix[:-1] or "config"
     hints = get_type_hints(cls)
     for f in dataclasses.fields(cls):
         if f.name not in data:
+            if f"{prefix}{f.name}" in ADDED_KEYS:
+                continue
             return f"{prefix}{f.name}"
         if dataclasses.is_dataclass(hints[f.name]):
             sub = missing_key(hints[f.name], data[f.name], f"{prefix}{f.name}.")  # type: ignore[arg-type]

@@ -357,8 +357,32 @@ def evaluate_agent(cfg: ExperimentConfig, run: Path, agent: str) -> EvalSummary:
         agent_minus_policy_fused=paired,
     )
     summary.to_json(files.summary)
+    _log_evaluation(layout, name, summary)
     record_time(run, f"eval_{name}", time.perf_counter() - t0)
     return summary
+
+
+def _log_evaluation(layout: RunLayout, agent: str, summary: EvalSummary) -> None:
+    """The evaluation's headline numbers as TensorBoard scalars beside the agent's training
+    (``agents/<agent>/tensorboard/evaluation``, tags ``eval/<number>/<policy>``, at the agent's
+    training steps), so that runs compare in TensorBoard."""
+    from torch.utils.tensorboard import SummaryWriter
+
+    files = layout.agent(agent)
+    steps = TrainingSummary.load(files.training).steps if files.training.exists() else 0
+    writer = SummaryWriter(log_dir=str(files.tensorboard / "evaluation"))
+    try:
+        for policy, h in summary.policies.items():
+            for key in ("accuracy_fused", "accuracy_most_confident", "accuracy_start_view"):
+                writer.add_scalar(f"eval/{key}/{policy}", h[key], steps)
+            writer.add_scalar(
+                f"eval/new_views_per_episode/{policy}", h["new_views_per_episode"], steps
+            )
+            writer.add_scalar(f"eval/refused_actions/{policy}", h["refused_actions"], steps)
+        for policy, d in summary.agent_minus_policy_fused.items():
+            writer.add_scalar(f"eval/agent_minus_{policy}_fused", d["difference"], steps)
+    finally:
+        writer.close()
 
 
 def _headline(m: dict[str, Any]) -> dict[str, Any]:

@@ -65,6 +65,8 @@ class Validation(BaseCallback):
         )
         if getattr(model, "_logger", None) is not None:  # no logger before learn() (resumed, done)
             model.logger.record("validation/mean_cdiff", mean)
+            for k, v in enumerate(per_object):
+                model.logger.record(f"validation_per_object/cdiff_{k:02d}", float(v))
         atomic_write_csv(self.files.validation, self.rows)
         if mean > self.best:
             self.best = mean
@@ -120,6 +122,28 @@ class Checkpoints(BaseCallback):
     def save(self, model: Any, at_starts: bool) -> None:
         """Write a checkpoint of ``model`` now (also after ``learn()``: the last one)."""
         self.write(self.out, model, self.rows, self.seconds(), at_starts)
+
+
+class HParams(BaseCallback):
+    """The run's settings as TensorBoard hyperparameters (the HPARAMS tab), with the validation
+    mean C_diff as their metric, so that runs compare in TensorBoard."""
+
+    def __init__(self, hparams: dict[str, Any]) -> None:
+        super().__init__()
+        self.hparams = {
+            k: v if isinstance(v, (int, float, str, bool)) else str(v) for k, v in hparams.items()
+        }
+
+    def _on_training_start(self) -> None:
+        from stable_baselines3.common.logger import HParam
+
+        metrics = {"validation/mean_cdiff": 0.0}  # a placeholder: the scalars fill it in
+        self.logger.record(
+            "hparams", HParam(self.hparams, metrics), exclude=("stdout", "log", "json", "csv")
+        )
+
+    def _on_step(self) -> bool:
+        return True
 
 
 class ProgressBar(BaseCallback):

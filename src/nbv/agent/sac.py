@@ -104,6 +104,34 @@ def run_validation(
     return float(means.mean()), means
 
 
+def hparams(cfg: ExperimentConfig) -> dict[str, Any]:
+    """What an agent's run is, for TensorBoard's hyperparameter view."""
+    e, a = cfg.env, cfg.agent
+    return {
+        "preset": cfg.name,
+        "seed": cfg.seed,
+        "mode": cfg.scene.mode,
+        "classifier": e.classifier,
+        "observation": e.observation,
+        "fuse_probabilities": e.fuse_probabilities,
+        "step_features": e.step_features,
+        "unreachable": e.unreachable,
+        "reward": e.reward,
+        "steps_per_episode": e.steps_per_episode,
+        "image_size_px": cfg.scene.camera.size_px,
+        "view": cfg.scene.camera.view,
+        "total_steps": a.total_steps,
+        "lr": a.lr,
+        "batch_size": a.batch_size,
+        "gamma": a.gamma,
+        "tau": a.tau,
+        "buffer_size": a.buffer_size,
+        "net_arch": str(list(a.net_arch)),
+        "n_envs": a.n_envs,
+        "init_from": a.init_from or "-",
+    }
+
+
 def _validate_random_views(
     cfg: ExperimentConfig, run: Path, starts: dict[str, np.ndarray], files: AgentFiles
 ) -> None:
@@ -131,7 +159,7 @@ def train(
     import torch
     from stable_baselines3.common.callbacks import CallbackList
 
-    from nbv.agent.callbacks import Checkpoints, ProgressBar, Validation
+    from nbv.agent.callbacks import Checkpoints, HParams, ProgressBar, Validation
     from nbv.env import NextBestViewEnv
 
     layout = RunLayout(run)
@@ -176,7 +204,7 @@ def train(
             bar = ProgressBar(a.total_steps, model.num_timesteps, f"agent {name}")
             model.learn(
                 a.total_steps - model.num_timesteps,
-                callback=CallbackList([bar, validation, checkpoints]),
+                callback=CallbackList([bar, HParams(hparams(cfg)), validation, checkpoints]),
                 reset_num_timesteps=False,
                 tb_log_name="sac",
                 progress_bar=False,

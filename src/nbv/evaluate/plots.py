@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -72,16 +73,28 @@ def umap_embedding(
         )
         xy = reducer.fit_transform(probs)
     fig, ax = plt.subplots(figsize=(6, 5))
-    cmap = plt.get_cmap("tab20", len(names))
     for k, name in enumerate(names):
         sel = labels == k
         if np.any(sel):
-            ax.scatter(xy[sel, 0], xy[sel, 1], s=6, color=cmap(k), label=_short(name))
+            colour, marker = class_style(k)
+            ax.scatter(xy[sel, 0], xy[sel, 1], s=9, color=colour, marker=marker, label=_short(name))
     ax.legend(fontsize=6, markerscale=2, ncol=2, loc="best")
     ax.set_xticks([])
     ax.set_yticks([])
     ax.set_title(title, fontsize=9)
     _save(fig, path)
+
+
+#: ten colours (tab10) times three markers: 18 classes (and up to 30) told apart in a scatter;
+#: tab20's light and dark pairs of one hue were not
+_MARKERS = ("o", "^", "s")
+
+
+def class_style(k: int) -> tuple[Any, str]:
+    """The colour and marker of class ``k`` in scatter plots."""
+    import matplotlib
+
+    return matplotlib.colormaps["tab10"](k % 10), _MARKERS[(k // 10) % len(_MARKERS)]
 
 
 def validation_curves(run: Path) -> Path | None:
@@ -100,6 +113,7 @@ def validation_curves(run: Path) -> Path | None:
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6, 3.5))
     ax.axhline(0.0, color="0.4", lw=0.8)
+    references = 0
     for files in agents:
         with files.validation.open() as fh:
             rows = list(csv.DictReader(fh))
@@ -115,7 +129,9 @@ def validation_curves(run: Path) -> Path | None:
         if files.validation_random.exists():
             level = float(read_json(files.validation_random, "random validation")["mean_cdiff"])
             ax.axhline(level, color=line.get_color(), ls="--", lw=1)
-    ax.plot([], [], color="0.3", ls="--", lw=1, label="random views (same starts)")
+            references += 1
+    if references:
+        ax.plot([], [], color="0.3", ls="--", lw=1, label="random views (same starts)")
     ax.set_xlabel("training steps")
     ax.set_ylabel("validation mean C_diff")
     ax.grid(alpha=0.3)

@@ -36,6 +36,30 @@ def _ci(h: dict[str, Any]) -> str:
     return f" [{100 * ci[0]:.0f}, {100 * ci[1]:.0f}]"
 
 
+def figure_grid(
+    run: Path, figures: list[tuple[str, Path]], summary: str, per_row: int = 3
+) -> list[str]:
+    """Figures side by side (``per_row`` to a row) in a collapsed block, so that the tables stay
+    at the top of the report; raw HTML, which both GitHub and report.html show."""
+    present = [(alt, p) for alt, p in figures if p.exists()]
+    if not present:
+        return []
+    width = f"{100 // per_row - 1}%"
+    imgs = [
+        f'<img src="{html.escape(str(p.relative_to(run)))}" alt="{html.escape(alt)}" '
+        f'title="{html.escape(alt)}" width="{width}">'
+        for alt, p in present
+    ]
+    return [
+        f"<details><summary>{html.escape(summary)} ({len(imgs)})</summary>",
+        "",
+        *imgs,
+        "",
+        "</details>",
+        "",
+    ]
+
+
 def _pct(v: float | None) -> str:
     return "-" if v is None else f"{100 * v:.1f}"
 
@@ -91,17 +115,25 @@ def build_markdown(run: Path, seeds: list[Path] | None = None) -> str:
         "number needs the true label, is stated with it.",
         "",
     ]
+    summaries = [
+        EvalSummary.load(e.summary) for e in layout.all_evaluations() if e.summary.exists()
+    ]
+    if summaries:  # the comparison that matters comes first; the paper's tables follow
+        out += headline(summaries)
     acc = layout.accuracy_md
     out += ["## 1. Classifiers (paper Table I)", ""]
     if acc.exists():
         out += [acc.read_text().strip(), ""]
-        for model in ("objects", "robot", "robot_pre"):
-            for s in ("objects", "robot"):
-                for kind in ("confusion", "umap"):
-                    p = layout.classifier(model).test_file(s, kind)
-                    if p.exists():
-                        out.append(f"![{model} on {s}: {kind}]({p.relative_to(run)})")
-        out.append("")
+        figures = [
+            (
+                f"{MODEL_LABELS[model]} on the {s} test set: {kind}",
+                layout.classifier(model).test_file(s, kind),
+            )
+            for kind in ("confusion", "umap")
+            for model in ("objects", "robot", "robot_pre")
+            for s in ("objects", "robot")
+        ]
+        out += figure_grid(run, figures, "confusion matrices and UMAP embeddings of the test sets")
     else:
         out += [
             "No classifier evaluated yet (`nbv classifier evaluate`); the paper's accuracy (%):",
@@ -134,12 +166,9 @@ def build_markdown(run: Path, seeds: list[Path] | None = None) -> str:
     else:
         out += ["(no agent trained yet)", ""]
 
-    summaries = [
-        EvalSummary.load(e.summary) for e in layout.all_evaluations() if e.summary.exists()
-    ]
     out += ["## 3. Evaluation", ""]
-    if summaries:
-        out += headline(summaries)
+    if not summaries:
+        out += headline(summaries)  # says what to run
     for summary in summaries:
         out += agent_section(run, summary)
     if seeds:
@@ -212,7 +241,7 @@ def headline(summaries: list[EvalSummary]) -> list[str]:
             "",
         ]
     return [
-        "### Headline: label-free agents against random views and a fixed sweep",
+        "## Headline: label-free agents against random views and a fixed sweep",
         "",
         "Accuracy % after all actions with decisions a deployed system can make (no label, no "
         "simulator look-ahead), every policy on the same start poses of its mode.",
@@ -321,13 +350,22 @@ def agent_section(run: Path, s: EvalSummary) -> list[str]:
             f"{_pct(h['accuracy_best_pose_oracle'])} | {h['cdiff']['best']:+.3f} |"
         )
     out.append("")
-    for fig in (
-        "accuracy_vs_actions.png",
-        "agent_best_pose_confusion.png",
-        "agent_best_pose_umap.png",
-    ):
-        if files.figure(fig).exists():
-            out.append(f"![{agent} {fig}]({files.figure(fig).relative_to(run)})")
+    if files.figure("accuracy_vs_actions.png").exists():
+        out.append(
+            f"![{agent}: accuracy after k actions]({files.figure('accuracy_vs_actions.png').relative_to(run)})"
+        )
+    out += figure_grid(
+        run,
+        [
+            (
+                f"{agent}: best pose (label-chosen) {kind}",
+                files.figure(f"agent_best_pose_{kind}.png"),
+            )
+            for kind in ("confusion", "umap")
+        ],
+        f"{agent}: confusion and UMAP at the best pose",
+        per_row=2,
+    )
     out += [
         "",
         "Brackets: 95 % bootstrap intervals over the start poses (one training seed; several seeds would also give the spread over training runs).",
