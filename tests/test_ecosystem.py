@@ -167,3 +167,58 @@ def test_sb3_evaluation_on_replayed_starts_gives_one_score(fake_classifier, tmp_
     assert np.allclose(info["commanded_pose"], starts["pose"][0])
     plain.close()
     replay.close()
+
+
+ZOO_FILE = Path(__file__).resolve().parents[1] / "configs" / "rl_zoo3" / "sac.yml"
+
+
+def test_the_zoo_hyperparameters_are_the_papers():
+    import yaml
+
+    from nbv import paper
+
+    hp = yaml.safe_load(ZOO_FILE.read_text())["nbv/NextBestView-v0"]
+    sac = paper.SAC
+    assert hp["n_timesteps"] == sac.total_steps and hp["batch_size"] == sac.batch_size
+    assert (hp["learning_rate"], hp["gamma"], hp["tau"]) == (sac.lr, sac.gamma, sac.tau)
+    assert hp["buffer_size"] == sac.buffer_size
+    assert hp["learning_starts"] == sac.learning_starts_per_class * 18
+    assert (hp["train_freq"], hp["gradient_steps"]) == (sac.train_freq, sac.gradient_steps)
+    assert hp["policy_kwargs"] == f"dict(net_arch={list(sac.net_arch)})"
+
+
+@pytest.mark.slow
+def test_rl_zoo3_trains_and_evaluates_with_the_documented_command(tiny_run: Path, tmp_path: Path):
+    """docs/ENV.md's command, shortened: the env's arguments on the command line reach both the
+    training and the evaluation env (in the yaml only, rl-zoo3 2.9 drops them for evaluation)."""
+    import subprocess
+    import sys
+
+    pytest.importorskip("rl_zoo3")
+    cmd = [
+        *(sys.executable, "-m", "rl_zoo3.train", "--algo", "sac", "--env", ENV_ID),
+        *("--gym-packages", "nbv.env", "-conf", str(ZOO_FILE), "-f", str(tmp_path / "zoo")),
+        *("--env-kwargs", f"run:'{tiny_run}'", "overrides:['env.observation=deployable']"),
+        *("-n", "120", "--eval-freq", "60", "--eval-episodes", "2", "--seed", "0"),
+        *("-params", "learning_starts:50", "buffer_size:1000", "--device", "cpu"),
+    ]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
+    assert list((tmp_path / "zoo").rglob("*.zip"))
+    assert list((tmp_path / "zoo").rglob("evaluations.npz"))  # the evaluation env was built
+
+
+def test_record_video_writes_an_episode(fake_classifier, tmp_path: Path):
+    pytest.importorskip("moviepy")  # gymnasium's RecordVideo needs it: `pip install -e ".[zoo]"`
+    from gymnasium.wrappers import RecordVideo
+
+    env = gym.make(
+        ENV_ID, config="tiny", classifier=fake_classifier, render_mode="rgb_array", render_size=64
+    )
+    env = RecordVideo(env, str(tmp_path / "videos"), episode_trigger=lambda e: e == 0)
+    env.reset(seed=0)
+    for _ in range(load_config("tiny").env.steps_per_episode):
+        env.step(env.action_space.sample())
+    env.close()
+    videos = list((tmp_path / "videos").glob("*.mp4"))
+    assert videos and videos[0].stat().st_size > 1000
