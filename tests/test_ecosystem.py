@@ -222,3 +222,15 @@ def test_record_video_writes_an_episode(fake_classifier, tmp_path: Path):
     env.close()
     videos = list((tmp_path / "videos").glob("*.mp4"))
     assert videos and videos[0].stat().st_size > 1000
+
+
+def test_sb3_contrib_trains_on_the_env(fake_classifier):
+    sb3_contrib = pytest.importorskip("sb3_contrib")  # `pip install -e ".[zoo]"` brings it
+
+    env = NextBestViewEnv(
+        load_config("tiny", ["env.observation=deployable"]), classifier=fake_classifier
+    )
+    model = sb3_contrib.TQC("MlpPolicy", env, learning_starts=20, batch_size=16, seed=0)
+    model.learn(40)
+    assert model.num_timesteps == 40
+    env.close()
