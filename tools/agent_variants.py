@@ -34,6 +34,8 @@ VARIANTS: dict[str, list[str]] = {
     "features": ["env.step_features=true"],
     "closest": ["env.unreachable=closest"],
     "fused": ["env.reward=fused_gain", "env.fuse_probabilities=true"],
+    "fused_obs": ["env.fuse_probabilities=true"],  # the fused observation alone
+    "fused_reward": ["env.reward=fused_gain"],  # the fused reward alone
     "features+fused": [
         "env.step_features=true",
         "env.reward=fused_gain",
