@@ -129,6 +129,47 @@ def markdown(results: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def validation_figure(roots: list[Path], out: Path) -> None:
+    """Validation mean C_diff vs training steps, one colour per variant, one line per seed
+    (--root), from each variant's agents/<agent>/validation.csv."""
+    import csv
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    ax.axhline(0.0, color="0.4", lw=0.8)
+    colours = {name: f"C{i}" for i, name in enumerate(VARIANTS)}
+    seen: set[str] = set()
+    for root in roots:
+        for name in VARIANTS:
+            path = root / name / "agents" / AGENT / "validation.csv"
+            if not path.exists():
+                continue
+            with path.open() as fh:
+                rows = list(csv.DictReader(fh))
+            ax.plot(
+                [int(r["step"]) for r in rows],
+                [float(r["mean_cdiff"]) for r in rows],
+                color=colours[name],
+                marker="o",
+                ms=3,
+                alpha=0.8,
+                label=None if name in seen else name,
+            )
+            seen.add(name)
+    ax.set_xlabel("training steps")
+    ax.set_ylabel("validation mean C_diff (per view)")
+    ax.set_title(f"{AGENT}, one line per seed", fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--source", type=Path, required=True, help="a run with trained classifiers")
@@ -138,7 +179,16 @@ def main() -> int:
     ap.add_argument("--steps", type=int, default=20000)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--episodes", type=int, default=10, help="evaluation starts per object")
+    ap.add_argument(
+        "--figure",
+        nargs="+",
+        type=Path,
+        help="only draw the validation curves of these --root folders into --root/validation.png",
+    )
     args = ap.parse_args()
+    if args.figure:
+        validation_figure(args.figure, args.root / "validation.png")
+        return 0
     args.root.mkdir(parents=True, exist_ok=True)
     out = args.root / "results.json"
     results = json.loads(out.read_text()) if out.exists() else []
