@@ -129,6 +129,66 @@ def markdown(results: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+KS = (1, 2, 3, 5, 10)
+
+
+def _mean_ci(values: list[float]) -> str:
+    """Mean and 95 % t-interval over seeds, in %."""
+    import numpy as np
+    from scipy import stats
+
+    v = 100 * np.asarray(values, dtype=float)
+    if len(v) < 2:
+        return f"{v.mean():.1f}"
+    half = stats.t.ppf(0.975, len(v) - 1) * v.std(ddof=1) / np.sqrt(len(v))
+    return f"{v.mean():.1f} [{v.mean() - half:.1f}, {v.mean() + half:.1f}]"
+
+
+def summary(roots: list[Path]) -> str:
+    """Per variant and policy, over the seeds (--root folders) that have it: label-free accuracy
+    after k actions (fused; most confident after all), the agent minus random views (paired per
+    seed, then over seeds), refused actions and new views per episode."""
+    from nbv.results import EvalSummary, load_policy_metrics
+    from nbv.run import RunLayout
+
+    lines = [
+        f"Over {len(roots)} seeds (one agent per seed and variant; the same classifiers and "
+        "evaluation starts): mean [95 % t-interval over seeds], %.",
+        "",
+        "| variant | policy | seeds | "
+        + " | ".join(f"fused after {k}" for k in KS)
+        + " | most confident after 10 | agent - random (fused, 10) | refused | new views |",
+        "|---|---|---|" + "---|" * (len(KS) + 4),
+    ]
+    for name in VARIANTS:
+        runs = [r / name for r in roots if RunLayout(r / name).evaluation(AGENT).summary.exists()]
+        if not runs:
+            continue
+        for policy in ("agent", "random", "sweep"):
+            per: dict[str, list[float]] = {}
+            for run in runs:
+                files = RunLayout(run).evaluation(AGENT)
+                m = load_policy_metrics(files.metrics(policy))
+                av = m["accuracy_vs_actions"]
+                for k in KS:
+                    per.setdefault(f"f{k}", []).append(av["fused"][k])
+                per.setdefault("mc", []).append(av["most_confident"][10])
+                per.setdefault("refused", []).append(m["refused_actions"])
+                per.setdefault("views", []).append(m["new_views_per_episode"])
+                if policy == "agent":
+                    d = EvalSummary.load(files.summary).agent_minus_policy_fused["random"]
+                    per.setdefault("diff", []).append(d["difference"])
+            views = sum(per["views"]) / len(per["views"])
+            lines.append(
+                f"| {name} | {'learned' if policy == 'agent' else policy} | {len(runs)} | "
+                + " | ".join(_mean_ci(per[f"f{k}"]) for k in KS)
+                + f" | {_mean_ci(per['mc'])} | "
+                + (_mean_ci(per["diff"]) if "diff" in per else "")
+                + f" | {_mean_ci(per['refused'])} | {views:.1f} |"
+            )
+    return "\n".join(lines) + "\n"
+
+
 def validation_figure(roots: list[Path], out: Path) -> None:
     """Validation mean C_diff vs training steps, one colour per variant, one line per seed
     (--root), from each variant's agents/<agent>/validation.csv."""
@@ -183,11 +243,15 @@ def main() -> int:
         "--figure",
         nargs="+",
         type=Path,
-        help="only draw the validation curves of these --root folders into --root/validation.png",
+        help="only summarise these --root folders (seeds): --root/summary.md (mean and interval "
+        "over seeds) and --root/validation.png",
     )
     args = ap.parse_args()
     if args.figure:
         validation_figure(args.figure, args.root / "validation.png")
+        text = summary(args.figure)
+        (args.root / "summary.md").write_text(text)
+        print(text)
         return 0
     args.root.mkdir(parents=True, exist_ok=True)
     out = args.root / "results.json"
