@@ -270,6 +270,36 @@ def cmd_reproduce(args: argparse.Namespace) -> None:
     print(f"study finished: {md} and {page}")
 
 
+def cmd_sweep(args: argparse.Namespace) -> None:
+    from nbv.config import load_config
+    from nbv.errors import ConfigError
+    from nbv.study import default_jobs, sweep
+
+    cfg = load_config(args.config or "quick", args.overrides)  # checked before any work
+    if not args.local_sequential:
+        import importlib.util
+
+        if importlib.util.find_spec("ray") is None:
+            raise ConfigError(
+                'nbv sweep: Ray is not installed (pip install -e ".[ray]"); or run the seeds '
+                "one after another here with --local-sequential"
+            )
+        raise ConfigError(
+            "nbv sweep: the Ray backend is not implemented yet; run the seeds one after another "
+            "with --local-sequential (the same run folders and report)"
+        )
+    if len(set(args.seeds)) != len(args.seeds):
+        raise ConfigError(f"--seeds: invalid value {args.seeds} (allowed: different seeds)")
+    md, page = sweep(
+        args.config or "quick",
+        args.overrides,
+        Path(args.runs),
+        args.seeds,
+        args.jobs or default_jobs(cfg),
+    )
+    print(f"sweep finished: {md} and {page}")
+
+
 def cmd_bench(args: argparse.Namespace) -> None:
     from nbv.bench.harness import run_bench
     from nbv.io import atomic_write_json
@@ -447,6 +477,31 @@ def build_parser() -> argparse.ArgumentParser:
         default=0,
         help="stages run at once, each in its own process, when they do not depend on each "
         "other (default: one per CPU core / classifier.threads); the results do not depend on it",
+    )
+
+    p = sub.add_parser(
+        "sweep",
+        help="the study for several seeds, one run folder per seed, and the across-seed report",
+    )
+    p.set_defaults(handler=cmd_sweep)
+    _config_args(p, config_help="tiny | quick | standard | paper | a YAML file (default: quick)")
+    p.add_argument("--seeds", nargs="+", type=int, required=True, help="e.g. --seeds 0 1 2")
+    p.add_argument("--runs", required=True, help="folder of the seeds' run folders (DIR/seed-K)")
+    p.add_argument(
+        "--local-sequential",
+        action="store_true",
+        help="the seeds one after another on this machine, without Ray",
+    )
+    p.add_argument(
+        "--address",
+        default=None,
+        help="a Ray cluster (auto | ray://HOST:PORT); not available yet: use --local-sequential",
+    )
+    p.add_argument(
+        "--jobs",
+        type=_positive_int,
+        default=0,
+        help="with --local-sequential: stages run at once within a seed (as reproduce --jobs)",
     )
     return parser
 

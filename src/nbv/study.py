@@ -6,7 +6,7 @@ The CLI calls exactly one of these per command; ``reproduce`` calls them in orde
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -577,3 +577,36 @@ def reproduce(cfg: ExperimentConfig, run: Path, jobs: int = 1) -> tuple[Path, Pa
     paths = write_report(run)
     log(f"[reproduce] done in {seconds:.0f} s (this call, jobs {jobs})")
     return paths
+
+
+def seed_run(runs: Path, seed: int) -> Path:
+    """The run folder of ``seed`` in a sweep's folder."""
+    return runs / f"seed-{seed}"
+
+
+def sweep(
+    config: str,
+    overrides: Sequence[str],
+    runs: Path,
+    seeds: Sequence[int],
+    jobs: int = 1,
+) -> tuple[Path, Path]:
+    """The study (:func:`reproduce`) for each seed, one after another, each in its own run
+    folder ``runs/seed-K`` (a normal run: every command understands it, and it resumes), then
+    the across-seed report in ``runs/``. A seed's run is exactly ``nbv reproduce --config CONFIG
+    --set ... --set seed=K``."""
+    from nbv.evaluate.report import write_sweep_report
+    from nbv.run import RunLock, open_run
+
+    folders = []
+    for k, seed in enumerate(seeds):
+        # a folder made before must hold the same study (open_run refuses another config)
+        run, cfg = open_run(seed_run(runs, seed), config, [*overrides, f"seed={seed}"])
+        log(f"[sweep] seed {seed} ({k + 1} of {len(seeds)}) -> {run}")
+        lock = RunLock(run)
+        try:
+            reproduce(cfg, run, jobs)
+        finally:
+            lock.release()
+        folders.append(run)
+    return write_sweep_report(runs, folders)

@@ -399,6 +399,38 @@ def markdown_to_html(md: str, run: Path) -> str:
     )
 
 
+def write_sweep_report(root: Path, runs: list[Path]) -> tuple[Path, Path]:
+    """``root/report.md`` and ``root/report.html`` of a sweep: the label-free accuracy of every
+    agent and policy over the seeds (mean and 95 % t-interval), each seed's headline, and where
+    each seed's own report is."""
+    from nbv.run import RunLayout
+
+    out = [
+        f"# nbv sweep: {html.escape(str(root))}",
+        "",
+        f"{len(runs)} run folders, the same study with different seeds; each has its own full "
+        "report (`report.html` in its folder).",
+        "",
+        "## Across seeds",
+        "",
+        *seed_table(runs),
+    ]
+    for run in runs:
+        summaries = [
+            EvalSummary.load(e.summary)
+            for e in RunLayout(run).all_evaluations()
+            if e.summary.exists()
+        ]
+        out += [f"## {html.escape(run.name)}", ""]
+        lines = headline(summaries)
+        out += [line.replace("## Headline", "### Headline", 1) for line in lines]
+    md = "\n".join(out) + "\n"
+    root.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(root / "report.md", md)
+    atomic_write_text(root / "report.html", markdown_to_html(md, root))
+    return root / "report.md", root / "report.html"
+
+
 def write_report(run: Path, seeds: list[Path] | None = None) -> tuple[Path, Path]:
     """``report.md`` and ``report.html`` of ``run``. ``seeds``: other run folders of the same
     study with other seeds (intervals over seeds); each must differ from ``run`` only in its
