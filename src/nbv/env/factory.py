@@ -211,7 +211,12 @@ def make_vec_env(
         from nbv.env import BatchedVecEnv
 
         fns = [make_env_fn(cfg, run, s, 1, deferred=True, index=i) for i, s in enumerate(seeds)]
+        from nbv.objects import ObjectSet
+
         model = classifier() if classifier else load_classifier(cfg, None, run, threads=1)
+        # the workers' envs have no model of their own: check the batched one here
+        names = ObjectSet.from_config(cfg.scene.objects).names
+        check_classifier_fits(cfg, model, names, run, None if classifier is None else model)
         vec = BatchedVecEnv(fns, model)
         return VecMonitor(vec) if monitor else vec
     fns = [
