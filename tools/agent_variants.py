@@ -130,25 +130,29 @@ def markdown(results: list[dict]) -> str:
 
 
 KS = (1, 2, 3, 5, 10)
+#: the k at which the agent's paired difference to random views and the sweep is shown (the
+#: issue's goal is at 2 and 3 views)
+DIFF_KS = (2, 3, 10)
 
 
-def _mean_ci(values: list[float]) -> str:
+def _mean_ci(values: list[float], signed: bool = False) -> str:
     """Mean and 95 % t-interval over seeds, in %."""
     import numpy as np
     from scipy import stats
 
     v = 100 * np.asarray(values, dtype=float)
+    f = "+.1f" if signed else ".1f"
     if len(v) < 2:
-        return f"{v.mean():.1f}"
+        return f"{v.mean():{f}}"
     half = stats.t.ppf(0.975, len(v) - 1) * v.std(ddof=1) / np.sqrt(len(v))
-    return f"{v.mean():.1f} [{v.mean() - half:.1f}, {v.mean() + half:.1f}]"
+    return f"{v.mean():{f}} [{v.mean() - half:{f}}, {v.mean() + half:{f}}]"
 
 
 def summary(roots: list[Path]) -> str:
     """Per variant and policy, over the seeds (--root folders) that have it: label-free accuracy
     after k actions (fused; most confident after all), the agent minus random views (paired per
     seed, then over seeds), refused actions and new views per episode."""
-    from nbv.results import EvalSummary, load_policy_metrics
+    from nbv.results import load_policy_metrics
     from nbv.run import RunLayout
 
     lines = [
@@ -157,8 +161,10 @@ def summary(roots: list[Path]) -> str:
         "",
         "| variant | policy | seeds | "
         + " | ".join(f"fused after {k}" for k in KS)
-        + " | most confident after 10 | agent - random (fused, 10) | refused | new views |",
-        "|---|---|---|" + "---|" * (len(KS) + 4),
+        + " | most confident after 10 | "
+        + " | ".join(f"agent - {b} (fused, {k})" for b in ("random", "sweep") for k in DIFF_KS)
+        + " | refused | new views |",
+        "|---|---|---|" + "---|" * (len(KS) + 3 + 2 * len(DIFF_KS)),
     ]
     for name in VARIANTS:
         runs = [r / name for r in roots if RunLayout(r / name).evaluation(AGENT).summary.exists()]
@@ -175,15 +181,23 @@ def summary(roots: list[Path]) -> str:
                 per.setdefault("mc", []).append(av["most_confident"][10])
                 per.setdefault("refused", []).append(m["refused_actions"])
                 per.setdefault("views", []).append(m["new_views_per_episode"])
-                if policy == "agent":
-                    d = EvalSummary.load(files.summary).agent_minus_policy_fused["random"]
-                    per.setdefault("diff", []).append(d["difference"])
+                if policy == "agent":  # paired per seed (the same starts), then over seeds
+                    for b in ("random", "sweep"):
+                        other = load_policy_metrics(files.metrics(b))["accuracy_vs_actions"]
+                        for k in DIFF_KS:
+                            d = av["fused"][k] - other["fused"][k]
+                            per.setdefault(f"d{b}{k}", []).append(d)
             views = sum(per["views"]) / len(per["views"])
+            diffs = [
+                _mean_ci(per[f"d{b}{k}"], signed=True) if policy == "agent" else ""
+                for b in ("random", "sweep")
+                for k in DIFF_KS
+            ]
             lines.append(
                 f"| {name} | {'learned' if policy == 'agent' else policy} | {len(runs)} | "
                 + " | ".join(_mean_ci(per[f"f{k}"]) for k in KS)
                 + f" | {_mean_ci(per['mc'])} | "
-                + (_mean_ci(per["diff"]) if "diff" in per else "")
+                + " | ".join(diffs)
                 + f" | {_mean_ci(per['refused'])} | {views:.1f} |"
             )
     return "\n".join(lines) + "\n"
@@ -248,6 +262,7 @@ def main() -> int:
     )
     args = ap.parse_args()
     if args.figure:
+        args.root.mkdir(parents=True, exist_ok=True)
         validation_figure(args.figure, args.root / "validation.png")
         text = summary(args.figure)
         (args.root / "summary.md").write_text(text)
