@@ -276,7 +276,19 @@ def cmd_sweep(args: argparse.Namespace) -> None:
     from nbv.study import default_jobs, sweep
 
     cfg = load_config(args.config or "quick", args.overrides)  # checked before any work
-    if not args.local_sequential:
+    if len(set(args.seeds)) != len(args.seeds):
+        raise ConfigError(f"--seeds: invalid value {args.seeds} (allowed: different seeds)")
+    if args.local_sequential:
+        if args.address is not None:
+            raise ConfigError("--address: a Ray cluster; it does not go with --local-sequential")
+        md, page = sweep(
+            args.config or "quick",
+            args.overrides,
+            Path(args.runs),
+            args.seeds,
+            args.jobs or default_jobs(cfg),
+        )
+    else:
         import importlib.util
 
         if importlib.util.find_spec("ray") is None:
@@ -284,20 +296,30 @@ def cmd_sweep(args: argparse.Namespace) -> None:
                 'nbv sweep: Ray is not installed (pip install -e ".[ray]"); or run the seeds '
                 "one after another here with --local-sequential"
             )
-        raise ConfigError(
-            "nbv sweep: the Ray backend is not implemented yet; run the seeds one after another "
-            "with --local-sequential (the same run folders and report)"
+        if args.jobs:
+            raise ConfigError(
+                f"--jobs: invalid value {args.jobs} with Ray (allowed: only with "
+                "--local-sequential; on Ray each stage's CPU and GPU request decides what runs "
+                "at once)"
+            )
+        address = args.address
+        if address is not None and not _is_ray_address(address):
+            raise ConfigError(
+                f"--address: invalid value {address!r} (allowed: auto | HOST:PORT | "
+                "ray://HOST:PORT)"
+            )
+        from nbv.ray_sweep import ray_sweep
+
+        md, page = ray_sweep(
+            args.config or "quick", args.overrides, Path(args.runs), args.seeds, address
         )
-    if len(set(args.seeds)) != len(args.seeds):
-        raise ConfigError(f"--seeds: invalid value {args.seeds} (allowed: different seeds)")
-    md, page = sweep(
-        args.config or "quick",
-        args.overrides,
-        Path(args.runs),
-        args.seeds,
-        args.jobs or default_jobs(cfg),
-    )
     print(f"sweep finished: {md} and {page}")
+
+
+def _is_ray_address(text: str) -> bool:
+    import re
+
+    return text == "auto" or re.fullmatch(r"(ray://)?[A-Za-z0-9_.\-]+:\d{1,5}", text) is not None
 
 
 def cmd_bench(args: argparse.Namespace) -> None:
@@ -490,12 +512,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--local-sequential",
         action="store_true",
-        help="the seeds one after another on this machine, without Ray",
+        help="the seeds one after another on this machine, without Ray (the same run folders "
+        "and report)",
     )
     p.add_argument(
         "--address",
         default=None,
-        help="a Ray cluster (auto | ray://HOST:PORT); not available yet: use --local-sequential",
+        help="the Ray cluster to run on (auto | HOST:PORT | ray://HOST:PORT); default: a local "
+        "Ray sized to this machine",
     )
     p.add_argument(
         "--jobs",

@@ -443,10 +443,11 @@ def _best_pose_umap(
 # ----------------------------------------------------------------------------- reproduce
 @dataclass(frozen=True)
 class Task:
-    """One resumable stage of ``nbv reproduce`` after the image sets: ``kind`` is the stage,
-    ``arg`` its model or agent folder, ``needs`` the names of the tasks it reads from."""
+    """One resumable stage of ``nbv reproduce``: ``kind`` is the stage, ``arg`` its model or
+    agent folder, ``needs`` the names of the tasks it reads from. :func:`study_tasks` lists those
+    between the image sets and the report (the two stages every other one waits for)."""
 
-    kind: Literal["classifier", "classifier_evaluation", "agent", "evaluation"]
+    kind: Literal["images", "classifier", "classifier_evaluation", "agent", "evaluation", "report"]
     arg: str = ""
     needs: tuple[str, ...] = ()
 
@@ -477,8 +478,14 @@ def study_tasks(cfg: ExperimentConfig) -> list[Task]:
 
 
 def run_task(cfg: ExperimentConfig, run: Path, task: Task) -> None:
-    """Run one stage (in this process or in a ``--jobs`` worker)."""
-    if task.kind == "classifier":
+    """Run one stage (in this process, in a ``--jobs`` worker or in a Ray task)."""
+    if task.kind == "images":
+        generate_dataset(cfg, run)
+    elif task.kind == "report":
+        from nbv.evaluate.report import write_report
+
+        write_report(run)
+    elif task.kind == "classifier":
         log(f"[reproduce] classifier {MODEL_LABELS[task.arg]}")
         train_model(cfg, run, task.arg)
     elif task.kind == "classifier_evaluation":
