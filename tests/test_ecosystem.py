@@ -208,6 +208,32 @@ def test_rl_zoo3_trains_and_evaluates_with_the_documented_command(tiny_run: Path
     assert list((tmp_path / "zoo").rglob("evaluations.npz"))  # the evaluation env was built
 
 
+@pytest.mark.slow
+def test_rllib_ppo_trains_on_the_documented_env_id(tiny_run: Path):
+    """docs/ENV.md's RLlib snippet, one PPO iteration with one remote env runner: the
+    ``module:id`` form imports nbv inside the runner, the env_config reaches the env. Needs
+    ``pip install "ray[rllib]"`` (which pins its own gymnasium: use a venv of its own)."""
+    pytest.importorskip("ray.rllib")
+    import ray
+    from ray.rllib.algorithms.ppo import PPOConfig
+
+    steps = load_config("tiny").env.steps_per_episode
+    config = (
+        PPOConfig()
+        .environment(env="nbv.env:nbv/NextBestView-v0", env_config={"run": str(tiny_run)})
+        .env_runners(num_env_runners=1, rollout_fragment_length=4 * steps)
+        .training(train_batch_size=4 * steps, minibatch_size=2 * steps, num_epochs=1)
+    )
+    ray.init(num_cpus=2, include_dashboard=False)
+    try:
+        algo = config.build_algo()
+        result = algo.train()
+        algo.stop()
+    finally:
+        ray.shutdown()
+    assert result["env_runners"]["num_env_steps_sampled_lifetime"] >= 4 * steps
+
+
 def test_record_video_writes_an_episode(fake_classifier, tmp_path: Path):
     pytest.importorskip("moviepy")  # gymnasium's RecordVideo needs it: `pip install -e ".[zoo]"`
     from gymnasium.wrappers import RecordVideo
