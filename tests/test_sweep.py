@@ -26,25 +26,8 @@ def _numbers(run: Path) -> dict[str, object]:
 def test_a_local_sweep_is_reproduce_per_seed_and_reports_across_seeds(tmp_path: Path, capsys):
     runs = tmp_path / "sweep"
     sets = ["--set", "reproduce.agents=[agent4-deployable]"]  # one agent: the test stays short
-    assert (
-        main(
-            [
-                "sweep",
-                "--config",
-                "tiny",
-                *sets,
-                "--seeds",
-                "0",
-                "1",
-                "--runs",
-                str(runs),
-                "--local-sequential",
-                "--jobs",
-                "1",
-            ]
-        )
-        == 0
-    )
+    sweep = ["sweep", "--config", "tiny", *sets, "--seeds", "0", "1", "--runs", str(runs)]
+    assert main([*sweep, "--local-sequential", "--jobs", "1"]) == 0
     for seed in (0, 1):
         assert (runs / f"seed-{seed}" / "report.md").exists()
     alone = tmp_path / "alone"
@@ -72,23 +55,7 @@ def test_a_local_sweep_is_reproduce_per_seed_and_reports_across_seeds(tmp_path: 
     assert (runs / "report.html").exists()
     # a second call resumes: nothing is redone, the same numbers
     before = _numbers(runs / "seed-0")
-    assert (
-        main(
-            [
-                "sweep",
-                "--config",
-                "tiny",
-                *sets,
-                "--seeds",
-                "0",
-                "1",
-                "--runs",
-                str(runs),
-                "--local-sequential",
-            ]
-        )
-        == 0
-    )
+    assert main([*sweep, "--local-sequential"]) == 0
     assert _numbers(runs / "seed-0") == before
     capsys.readouterr()
     # another study in the same folder is refused, naming the difference
