@@ -20,7 +20,7 @@ import pytest
 from nbv.cli import main
 from nbv.config import load_config
 from nbv.errors import ConfigError, DataError
-from nbv.ray_sweep import check_fits, stage_resources, wants_gpu
+from nbv.ray_sweep import check_fits, stage_resources, submission_order, wants_gpu
 from nbv.study import Task, study_tasks
 
 HAS_RAY = importlib.util.find_spec("ray") is not None
@@ -65,6 +65,19 @@ def test_each_stage_asks_for_what_it_uses():
         assert stage_resources(cfg, task.kind, False)["num_cpus"] >= 1
     with pytest.raises(ValueError, match="unknown stage"):
         stage_resources(cfg, "painting", False)
+
+
+def test_stages_are_handed_to_ray_after_what_they_read_from():
+    cfg = load_config("tiny", ["reproduce.agents=[agent4, agent5]"])  # agent5 starts from agent4
+    tasks = study_tasks(cfg)
+    for listed in (tasks, tasks[::-1]):
+        order = [t.name for t in submission_order(listed)]
+        assert sorted(order) == sorted(t.name for t in tasks)
+        for task in tasks:
+            assert all(order.index(n) < order.index(task.name) for n in task.needs)
+    loop = [Task("agent", "a", ("agent b",)), Task("agent", "b", ("agent a",))]
+    with pytest.raises(ValueError, match="wait for each other"):
+        submission_order(loop)
 
 
 def test_a_stage_that_fits_no_node_is_refused_naming_its_key():

@@ -178,6 +178,22 @@ def ray_sweep(
     return write_sweep_report(runs, folders)
 
 
+def submission_order(tasks: list[Task]) -> list[Task]:
+    """``tasks`` with each one after the tasks it reads from (among those listed), in list
+    order otherwise: Ray is handed a task's dependencies as results, so they must exist first."""
+    known = {t.name for t in tasks}
+    waiting, order, placed = list(tasks), [], set()
+    while waiting:
+        ready = [t for t in waiting if all(n in placed or n not in known for n in t.needs)]
+        if not ready:
+            raise ValueError(f"tasks wait for each other: {[t.name for t in waiting]}")
+        for task in ready:
+            order.append(task)
+            placed.add(task.name)
+            waiting.remove(task)
+    return order
+
+
 def _check_reachable(address: str, timeout_s: float = 5.0) -> None:
     """A ``HOST:PORT`` or ``ray://HOST:PORT`` that nothing answers on fails here, at once (Ray
     itself would retry for minutes)."""
@@ -211,8 +227,9 @@ def _run_graph(ray: Any, cfgs: list[ExperimentConfig], folders: list[Path]) -> l
 
         images = submit(Task("images"), [])
         by_name: dict[str, Any] = {}
-        for task in study_tasks(cfg):
-            by_name[task.name] = submit(task, [images, *(by_name[n] for n in task.needs)])
+        for task in submission_order(study_tasks(cfg)):
+            after = [by_name[n] for n in task.needs if n in by_name]
+            by_name[task.name] = submit(task, [images, *after])
         report = submit(Task("report"), list(by_name.values()))
         refs += [images, *by_name.values(), report]
         log(f"[sweep] seed {cfg.seed}: {len(by_name) + 2} stages submitted -> {run}")
