@@ -280,7 +280,10 @@ def cmd_sweep(args: argparse.Namespace) -> None:
         raise ConfigError(f"--seeds: invalid value {args.seeds} (allowed: different seeds)")
     if args.local_sequential:
         if args.address is not None:
-            raise ConfigError("--address: a Ray cluster; it does not go with --local-sequential")
+            raise ConfigError(
+                f"--address: invalid value {args.address!r} with --local-sequential (allowed: "
+                "only without it, to run the seeds on that Ray cluster)"
+            )
         md, page = sweep(
             args.config or "quick",
             args.overrides,
