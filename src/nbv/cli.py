@@ -292,37 +292,18 @@ def cmd_sweep(args: argparse.Namespace) -> None:
             args.jobs or default_jobs(cfg),
         )
     else:
-        import importlib.util
-
-        if importlib.util.find_spec("ray") is None:
-            raise ConfigError(
-                'nbv sweep: Ray is not installed (pip install -e ".[ray]"); or run the seeds '
-                "one after another here with --local-sequential"
-            )
         if args.jobs:
             raise ConfigError(
                 f"--jobs: invalid value {args.jobs} with Ray (allowed: only with "
                 "--local-sequential; on Ray each stage's CPU and GPU request decides what runs "
                 "at once)"
             )
-        address = args.address
-        if address is not None and not _is_ray_address(address):
-            raise ConfigError(
-                f"--address: invalid value {address!r} (allowed: auto | HOST:PORT | "
-                "ray://HOST:PORT)"
-            )
-        from nbv.ray_sweep import ray_sweep
+        from nbv.ray_sweep import ray_sweep  # checks that Ray is there and --address first
 
         md, page = ray_sweep(
-            args.config or "quick", args.overrides, Path(args.runs), args.seeds, address
+            args.config or "quick", args.overrides, Path(args.runs), args.seeds, args.address
         )
     print(f"sweep finished: {md} and {page}")
-
-
-def _is_ray_address(text: str) -> bool:
-    import re
-
-    return text == "auto" or re.fullmatch(r"(ray://)?[A-Za-z0-9_.\-]+:\d{1,5}", text) is not None
 
 
 def cmd_bench(args: argparse.Namespace) -> None:

@@ -19,6 +19,7 @@ Ray is an optional extra (``pip install -e ".[ray]"``); nothing here imports it 
 from __future__ import annotations
 
 import logging
+import re
 import socket
 import time
 from collections.abc import Sequence
@@ -135,7 +136,7 @@ def ray_sweep(
     sweep."""
     try:
         import ray
-    except ImportError:  # pragma: no cover - the CLI checks first
+    except ImportError:
         raise ConfigError(
             'nbv sweep: Ray is not installed (pip install -e ".[ray]"); or run the seeds one '
             "after another here with --local-sequential"
@@ -144,7 +145,7 @@ def ray_sweep(
     from nbv.io import atomic_write_json
 
     if address not in (None, "auto"):
-        _check_reachable(address)
+        check_address(address)
     started_here = not ray.is_initialized()
     if started_here:
         try:
@@ -194,13 +195,17 @@ def submission_order(tasks: list[Task]) -> list[Task]:
     return order
 
 
-def _check_reachable(address: str, timeout_s: float = 5.0) -> None:
-    """A ``HOST:PORT`` or ``ray://HOST:PORT`` that nothing answers on fails here, at once (Ray
-    itself would retry for minutes)."""
-    host, _, port = address.removeprefix("ray://").rpartition(":")
+def check_address(address: str, timeout_s: float = 5.0) -> None:
+    """``HOST:PORT`` or ``ray://HOST:PORT``, and something answers there: otherwise a one-line
+    error now (Ray itself would retry for minutes)."""
+    match = re.fullmatch(r"(?:ray://)?([A-Za-z0-9_.\-]+):(\d{1,5})", address)
+    if match is None:
+        raise ConfigError(
+            f"--address: invalid value {address!r} (allowed: auto | HOST:PORT | ray://HOST:PORT)"
+        )
     try:
-        socket.create_connection((host, int(port)), timeout=timeout_s).close()
-    except (OSError, ValueError) as exc:
+        socket.create_connection((match[1], int(match[2])), timeout=timeout_s).close()
+    except OSError as exc:
         raise ConfigError(
             f"--address: cannot reach a Ray cluster at {address!r} ({exc}); start one with "
             "`ray start --head` (docs/SCALE.md), or leave --address out for a local Ray"
