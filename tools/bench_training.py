@@ -5,10 +5,10 @@
   XLA_FLAGS="--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1" \\
       OMP_NUM_THREADS=1 python tools/bench_training.py --run runs/standard --sbx
 
-Without --sbx: nbv bench's training loop (:func:`nbv.bench.harness.bench_training_loop`) with 1
-env, 2 subprocess envs and 2 batched envs (2 updates per call), interleaved. With --sbx:
-stable-baselines3's and SBX's SAC with the same settings on the same env. Prints JSON; measure
-on an idle machine.
+nbv bench's training loop (:func:`nbv.bench.harness.bench_training_loop`), interleaved: without
+--sbx with 1 env, 2 subprocess envs and 2 batched envs (2 updates per call); with --sbx
+stable-baselines3's and SBX's SAC on 1 env, the same settings. Prints JSON; measure on an idle
+machine.
 """
 
 from __future__ import annotations
@@ -17,49 +17,10 @@ import argparse
 import json
 import statistics
 import sys
-import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
-
-
-def sac_loop(algo: str, config: str, run: Path | None, steps: int) -> float:
-    """Env steps/s of ``algo`` (sb3 | sbx) SAC training on one robot-mode env."""
-    import torch
-
-    from nbv.bench.harness import _bench_classifier
-    from nbv.config import load_config, with_overrides
-    from nbv.env.factory import make_vec_env
-
-    torch.set_num_threads(1)
-    cfg = with_overrides(load_config(config), "scene.mode=robot")
-    vec = make_vec_env(cfg, run, 0, n=1, classifier=_bench_classifier(cfg, run), monitor=False)
-    if algo == "sbx":
-        from sbx import SAC
-
-        kw: dict[str, str] = {}
-    else:
-        from stable_baselines3 import SAC  # type: ignore[assignment]
-
-        kw = {"device": "cpu"}
-    try:
-        model = SAC(
-            "MlpPolicy",
-            vec,
-            batch_size=cfg.agent.batch_size,
-            learning_starts=50,
-            gradient_steps=1,
-            policy_kwargs={"net_arch": list(cfg.agent.net_arch)},
-            seed=0,
-            **kw,
-        )
-        model.learn(200)  # warm-up (and, for SBX, the compilation)
-        t, done = time.perf_counter(), model.num_timesteps
-        model.learn(steps, reset_num_timesteps=False)
-        return (model.num_timesteps - done) / (time.perf_counter() - t)
-    finally:
-        vec.close()
 
 
 def main() -> int:
@@ -77,8 +38,11 @@ def main() -> int:
     runs: dict[str, list[float]] = {}
     for _ in range(args.reps):
         if args.sbx:
-            for algo in ("sb3", "sbx"):
-                runs.setdefault(algo, []).append(sac_loop(algo, args.config, args.run, args.steps))
+            from sbx import SAC as SBX_SAC
+
+            for algo, sac in (("sb3", None), ("sbx", SBX_SAC)):
+                v = bench_training_loop(cfg, args.steps, args.run, "robot", 1, "subprocess", sac)
+                runs.setdefault(algo, []).append(v)
         else:
             for key, n, kind in (
                 ("1env", 1, "subprocess"),

@@ -374,15 +374,19 @@ def bench_training_loop(
     mode: str = "objects",
     n_envs: int = 1,
     kind: str = "subprocess",
+    sac: Any = None,
 ) -> float:
     """SAC training env steps/s end to end (env steps + updates), with the paper's one gradient
     update per env step: ``n_envs`` envs (``kind`` subprocess or batched, as ``agent.n_envs`` /
     ``agent.vec_env``) and ``gradient_steps = n_envs`` per call, so the envs step at once while
-    the updates stay one per step."""
+    the updates stay one per step. ``sac``: the SAC class (default stable-baselines3's; SBX's
+    has the same API)."""
     import torch
-    from stable_baselines3 import SAC
 
     from nbv.env.factory import make_vec_env
+
+    if sac is None:
+        from stable_baselines3 import SAC as sac
 
     torch.set_num_threads(1)
     ecfg = with_overrides(cfg, f"scene.mode={mode}")
@@ -391,7 +395,7 @@ def bench_training_loop(
     )
     try:
         a = cfg.agent
-        model = SAC(
+        model = sac(
             "MlpPolicy",
             vec,
             batch_size=a.batch_size,
