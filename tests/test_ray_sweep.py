@@ -135,17 +135,23 @@ def test_a_ray_sweep_is_reproduce_per_seed(tmp_path: Path):
     assert _numbers(runs / "seed-0") != _numbers(runs / "seed-1")
 
 
-def _ray_worker(title: str) -> int | None:
-    """The pid of the Ray worker process whose title is ``ray::<title>`` (Ray names a worker
-    after the task it runs), or None."""
+def _processes() -> list[tuple[int, int, str]]:
+    """(pid, parent pid, command line with spaces) of every process; Ray names a worker process
+    ``ray::<task name>`` while it runs a task."""
+    out = []
     for pid in filter(str.isdigit, os.listdir("/proc")):
         try:
+            stat = Path(f"/proc/{pid}/stat").read_text()
             cmdline = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
         except OSError:
             continue
-        if cmdline.strip() == f"ray::{title}":
-            return int(pid)
-    return None
+        out.append((int(pid), int(stat.rsplit(")", 1)[1].split()[1]), cmdline.strip()))
+    return out
+
+
+def _ray_worker(title: str) -> int | None:
+    """The pid of the Ray worker process running the task named ``title``, or None."""
+    return next((pid for pid, _, cmd in _processes() if cmd == f"ray::{title}"), None)
 
 
 @needs_ray
@@ -180,34 +186,14 @@ def test_a_killed_worker_is_retried_and_the_stage_resumes_to_the_same_numbers(tm
     assert _numbers(runs / "seed-0") == _reproduce_alone(tmp_path / "alone", 0)
 
 
-def _children(pid: int) -> list[int]:
-    out = []
-    for p in filter(str.isdigit, os.listdir("/proc")):
-        try:
-            stat = Path(f"/proc/{p}/stat").read_text()
-        except OSError:
-            continue
-        if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
-            out.append(int(p))
-    return out
-
-
 def _doomed_stage(marker: str) -> tuple[int, int, str] | None:
     """(raylet pid, worker pid, stage) of a stage running on the node started with the custom
     resource ``marker``, or None."""
-    for pid in filter(str.isdigit, os.listdir("/proc")):
-        try:
-            cmd = Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace")
-        except OSError:
-            continue
-        if "raylet" in cmd.split("\0")[0] and marker in cmd:
-            for child in _children(int(pid)):
-                try:
-                    title = Path(f"/proc/{child}/cmdline").read_bytes().decode(errors="replace")
-                except OSError:
-                    continue
-                if title.startswith("ray::seed-"):
-                    return int(pid), child, title.strip("\0").split(" ", 1)[1]
+    procs = _processes()
+    raylets = {pid for pid, _, cmd in procs if "raylet/raylet" in cmd and marker in cmd}
+    for pid, parent, cmd in procs:
+        if parent in raylets and cmd.startswith("ray::seed-"):
+            return parent, pid, cmd.removeprefix("ray::").split(" ", 1)[1]
     return None
 
 
@@ -260,7 +246,8 @@ def test_a_two_node_cluster_runs_stages_on_both_nodes_and_survives_losing_one(tm
                 time.sleep(0.02)
             assert victim is not None, "no stage ran on the second node"
             time.sleep(0.3)  # mid-way
-            for pid in (victim[0], *_children(victim[0])):
+            doomed = [pid for pid, parent, _ in _processes() if parent == victim[0]]
+            for pid in (victim[0], *doomed):
                 with contextlib.suppress(ProcessLookupError):
                     os.kill(pid, signal.SIGKILL)
             _, err = job.communicate(timeout=900)
