@@ -44,13 +44,12 @@ def test_validation_runs_every_n_steps_and_keeps_the_best_model(tmp_path: Path):
     files = AgentFiles(tmp_path)
     logged: list[str] = []
     model = _Model()
-    val = Validation(
-        lambda m: (scores[m.num_timesteps], np.array([scores[m.num_timesteps]] * 2)),
-        10,
-        files,
-        [],
-        logged.append,
-    )
+
+    def run(m: _Model) -> dict[str, float]:
+        v = scores[m.num_timesteps]
+        return {"mean_cdiff": v, "cdiff_0": v, "cdiff_1": v, "fused_cdiff": 1 - v}
+
+    val = Validation(run, 10, files, [], logged.append)
     _drive(val, model, 35, lambda s: False)
     with files.validation.open() as fh:
         rows = list(csv.DictReader(fh))
@@ -60,9 +59,27 @@ def test_validation_runs_every_n_steps_and_keeps_the_best_model(tmp_path: Path):
     assert len(logged) == 3 and "best +0.300" in logged[-1]
 
 
+def test_the_best_model_is_picked_by_the_key_it_is_given(tmp_path: Path):
+    """agent.select_by=fused_cdiff: the row with the best fused C_diff keeps the model."""
+    scores = {10: (0.1, 0.5), 20: (0.3, 0.2), 30: (0.2, 0.4)}
+    files = AgentFiles(tmp_path)
+    logged: list[str] = []
+    val = Validation(
+        lambda m: dict(zip(("mean_cdiff", "fused_cdiff"), scores[m.num_timesteps], strict=True)),
+        10,
+        files,
+        [],
+        logged.append,
+        key="fused_cdiff",
+    )
+    _drive(val, _Model(), 35, lambda s: False)
+    assert files.best.read_text() == "10" and val.best == 0.5
+    assert "validation fused C_diff +0.400 (best +0.500)" in logged[-1]
+
+
 def test_a_resumed_validation_remembers_its_best(tmp_path: Path):
     val = Validation(
-        lambda m: (0.2, np.zeros(1)),
+        lambda m: {"mean_cdiff": 0.2, "cdiff_0": 0.2},
         10,
         AgentFiles(tmp_path),
         [{"step": 40, "mean_cdiff": 0.5, "cdiff_0": 0.5}],

@@ -172,21 +172,28 @@ def test_a_damaged_stored_config_is_one_line_not_the_paper_defaults(tmp_path: Pa
 
 def test_a_config_stored_before_a_key_was_added_is_complete(tmp_path: Path):
     """Run folders made before keys were added (config.ADDED_KEYS) still open, with the
-    defaults that give the earlier behaviour; any other lost key is still refused."""
+    values that give the earlier behaviour; any other lost key is still refused."""
     import yaml
 
-    from nbv.config import ADDED_KEYS, to_dict
+    from nbv.config import ADDED_KEYS, selection_metric, to_dict, with_overrides
 
-    run, cfg = open_run(tmp_path / "r", "tiny")
+    run, cfg = open_run(tmp_path / "r", "tiny", ["env.reward=fused_gain"])
+    assert selection_metric(cfg) == "fused_cdiff"  # a new run: picked by what it is paid for
     data = yaml.safe_load((run / "config.yaml").read_text())
     for key in ADDED_KEYS:
+        if key == "env.reward":  # kept: a fused_gain run of a version before agent.select_by
+            continue
         section, *rest = key.split(".")
         node = data[section]
         for part in rest[:-1]:
             node = node[part]
         del node[rest[-1]]
     (run / "config.yaml").write_text(yaml.safe_dump(data))
-    assert open_run(run)[1] == cfg  # the tiny preset has the defaults of all of them
+    # the defaults, but agent.select_by: before it, agents were picked by the per-view C_diff
+    before = [f"{k}={v}" for k, v in ADDED_KEYS.items() if v is not None]
+    assert before == ["agent.select_by=cdiff"]
+    reopened = open_run(run)[1]
+    assert reopened == with_overrides(cfg, *before) and selection_metric(reopened) == "cdiff"
     del data["env"]["observation"]
     (run / "config.yaml").write_text(yaml.safe_dump(data))
     with pytest.raises(ConfigError, match=r"no 'env.observation'"):

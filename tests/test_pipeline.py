@@ -84,9 +84,11 @@ def test_agent_evaluation_and_report(tiny_run: Path, capsys):
     random_level = json.loads(
         (tiny_run / "agents" / "agent4" / "validation_random.json").read_text()
     )
-    assert len(random_level["per_object"]) == 3
-    assert random_level["mean_cdiff"] == pytest.approx(np.mean(random_level["per_object"]))
-    assert -1.0 <= random_level["mean_cdiff"] <= 1.0
+    for column in ("mean_cdiff", "fused_cdiff"):  # as validation.csv: per view, and fused
+        prefix = "cdiff" if column == "mean_cdiff" else column
+        per_object = [random_level[f"{prefix}_{k}"] for k in range(3)]
+        assert random_level[column] == pytest.approx(np.mean(per_object))
+        assert -1.0 <= random_level[column] <= 1.0
 
     assert main(["evaluate", "--agent", "agent4", "--run", run]) == 0
     out = capsys.readouterr().out
@@ -409,6 +411,41 @@ def test_agent_trains_with_two_subprocess_envs(tiny_run: Path):
 
     # agent.vec_env: auto = batched classification where the classifier runs on CUDA
     assert training["vec_env"] == ("batched" if torch.cuda.is_available() else "subprocess")
+
+
+def test_a_fused_gain_agent_trains_overlapped_and_is_picked_by_its_fused_validation(
+    tiny_run: Path, tmp_path: Path
+):
+    """env.reward=fused_gain with agent.select_by=auto: best_model.zip is the row with the best
+    fused C_diff; agent.overlap trains with its env in a worker process; the report says both."""
+    import shutil
+
+    import yaml
+
+    run = tmp_path / "run"
+    for sub in ("images", "classifiers"):
+        shutil.copytree(tiny_run / sub, run / sub)
+    config = yaml.safe_load((tiny_run / "config.yaml").read_text())
+    config["env"]["reward"] = "fused_gain"
+    config["agent"]["overlap"] = True
+    (run / "config.yaml").write_text(yaml.safe_dump(config))
+    assert main(["agent", "train", "--agent", "agent3", "--run", str(run)]) == 0
+    folder = run / "agents" / "agent3"
+    training = json.loads((folder / "training.json").read_text())
+    assert training["select_by"] == "fused_cdiff" and training["overlap"]
+    assert training["vec_env"] == "subprocess" and training["steps"] == 60
+    with (folder / "validation.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    fused = [float(r["fused_cdiff"]) for r in rows]
+    best = rows[int(np.argmax(fused))]  # the first best row, as the callback keeps it
+    assert training["best_validation_fused_cdiff"] == pytest.approx(max(fused))
+    assert training["best_validation_mean_cdiff"] == pytest.approx(float(best["mean_cdiff"]))
+    assert {"fused_cdiff", "cdiff_0"} <= set(
+        json.loads((folder / "validation_random.json").read_text())
+    )
+    assert main(["report", "--run", str(run)]) == 0
+    report = (run / "report.md").read_text()
+    assert "best model picked by" in report and "| fused_cdiff |" in report
 
 
 def test_report_across_seeds_needs_the_same_study(tiny_run: Path, tmp_path: Path, capsys):

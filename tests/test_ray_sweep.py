@@ -56,6 +56,9 @@ def test_each_stage_asks_for_what_it_uses():
     assert stage_resources(cfg, "classifier", False) == {"num_cpus": 2, "num_gpus": 0}
     assert stage_resources(cfg, "classifier", True) == {"num_cpus": 2, "num_gpus": 1}
     assert stage_resources(cfg, "agent", True) == {"num_cpus": 2, "num_gpus": 0.25}
+    # agent.overlap: the updates run beside the environments, on a core of their own
+    overlapped = load_config("tiny", ["agent.overlap=true"])
+    assert stage_resources(overlapped, "agent", False) == {"num_cpus": 2, "num_gpus": 0}
     assert stage_resources(cfg, "evaluation", False) == {"num_cpus": 1, "num_gpus": 0}
     # classifier.threads 0 (all cores) asks for one; a CPU classifier asks for no GPU
     cpu = load_config("tiny", ["classifier.threads=0", "classifier.device=cpu"])
@@ -89,6 +92,9 @@ def test_a_stage_that_fits_no_node_is_refused_naming_its_key():
     with pytest.raises(ConfigError, match="classifier.device: invalid value 'cuda'"):
         check_fits(gpu, [{"CPU": 8.0}], False)
     check_fits(gpu, [{"CPU": 8.0, "GPU": 1.0}], True)
+    overlapped = load_config("tiny", ["agent.overlap=true"])
+    with pytest.raises(ConfigError, match=r"agent.n_envs \(\+1 with agent.overlap\): invalid"):
+        check_fits(overlapped, [{"CPU": 1.0}], False)
 
 
 def test_ray_sweep_arguments_are_checked_before_any_work(tmp_path: Path, capsys):

@@ -106,13 +106,19 @@ def test_killed_classifier_training_resumes_to_identical_weights(reference: Path
 
 
 @pytest.mark.parametrize(
-    "n_envs", [1, pytest.param(2, marks=pytest.mark.slow, id="2-subprocess-envs")]
+    ("n_envs", "overlap"),
+    [
+        (1, False),
+        pytest.param(1, True, id="overlapped"),
+        pytest.param(2, False, marks=pytest.mark.slow, id="2-subprocess-envs"),
+    ],
 )
 def test_killed_agent_training_resumes_bit_identically(
-    reference: Path, tmp_path: Path, n_envs: int
+    reference: Path, tmp_path: Path, n_envs: int, overlap: bool
 ):
     """Killed after a checkpoint and run again, an agent ends where an uninterrupted one does:
-    the same validation numbers to the last digit and the same weights."""
+    the same validation numbers to the last digit and the same weights (also with
+    ``agent.overlap``, whose deferred update a checkpoint runs first)."""
     import json
     import shutil
 
@@ -126,6 +132,7 @@ def test_killed_agent_training_resumes_bit_identically(
             shutil.copytree(reference / sub, run / sub)
         config = yaml.safe_load((reference / "config.yaml").read_text())
         config["agent"]["n_envs"] = n_envs
+        config["agent"]["overlap"] = overlap
         (run / "config.yaml").write_text(yaml.safe_dump(config))
     state = runs["killed"] / "agents" / "agent4" / "checkpoint.json"
     train = ["agent", "train", "--agent", "agent4", "--run"]

@@ -224,8 +224,9 @@ def cmd_agent_train(args: argparse.Namespace) -> None:
     s = train_agent(cfg, run, args.agent, args.observation, args.n_envs)
     print(
         f"agent {s.agent}: {s.steps} steps ({s.steps_per_second_this_call} steps/s this call), "
-        f"validation mean C_diff final {s.final_validation_mean_cdiff:+.3f}, best "
-        f"{s.best_validation_mean_cdiff:+.3f} -> {RunLayout(run).agent(s.agent).dir}"
+        f"validation mean C_diff final {s.final_validation_mean_cdiff:+.3f}, best model "
+        f"{s.best_validation_mean_cdiff:+.3f} (picked by {s.select_by}) -> "
+        f"{RunLayout(run).agent(s.agent).dir}"
     )
 
 

@@ -10,6 +10,7 @@ Units are in the field names (``_m`` metres, ``_deg`` degrees, ``_px`` pixels).
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 import types
@@ -321,12 +322,25 @@ class AgentConfig:
         "batched = workers render, one batched forward here (for a GPU); auto = batched when "
         "the classifier runs on CUDA",
     )
+    overlap: bool = _f(
+        False,
+        "step the env(s) in worker processes while this process makes the previous step's "
+        "gradient update (the next action then comes from the policy one update older); "
+        "faster on 2+ cores (docs/PERFORMANCE.md)",
+    )
     init_from: str = _f("", "start from this agent's best weights (agent5: agent4)")
     val_every_steps: int = _f(paper.SAC.val_every_steps, "validation interval (steps)", lo=1)
     val_episodes_per_object: int = _f(
         paper.SAC.val_episodes_per_object, "validation episodes per object", lo=1, hi=10_000
     )
     val_steps: int = _f(paper.SAC.val_steps, "deterministic steps per validation episode", lo=1)
+    select_by: Literal["auto", "cdiff", "fused_cdiff"] = _f(
+        "auto",
+        "the validation number that picks best_model.zip: cdiff = the paper's mean C_diff of an "
+        "episode's views; fused_cdiff = C_diff of the probabilities fused over the episode, "
+        "after its last step (the deployable decision); auto = fused_cdiff with "
+        "env.reward=fused_gain, else cdiff",
+    )
     checkpoint_every_steps: int = _f(
         paper.SAC.val_every_steps,
         "checkpoint (with replay buffer) interval (default: the validation interval)",
@@ -478,15 +492,34 @@ def from_dict(cls: type, data: dict[str, Any] | None, prefix: str = "") -> Any:
     return cls(**kwargs)
 
 
-#: Keys added after run folders were first written. Each one's default is the behaviour of the
-#: versions before it, so a stored config without it is complete (and means what it meant).
-ADDED_KEYS = (
-    "scene.camera.view",
-    "scene.camera.window_m",
-    "env.step_features",
-    "env.unreachable",
-    "env.reward",
-)
+#: Keys added after run folders were first written, each with the value that is the behaviour
+#: of the versions before it (None: its default is), so a stored config without it is complete
+#: and means what it meant (:func:`with_added_keys`).
+ADDED_KEYS: dict[str, Any] = {
+    "scene.camera.view": None,
+    "scene.camera.window_m": None,
+    "env.step_features": None,
+    "env.unreachable": None,
+    "env.reward": None,
+    "agent.overlap": None,
+    "agent.select_by": "cdiff",  # before it, every agent was picked by the per-view C_diff
+}
+
+
+def with_added_keys(data: dict[str, Any]) -> dict[str, Any]:
+    """A stored config (nested dict) with each key of :data:`ADDED_KEYS` it lacks set to the
+    value its version meant."""
+    out = copy.deepcopy(data)
+    for key, before in ADDED_KEYS.items():
+        if before is None:
+            continue
+        *parents, leaf = key.split(".")
+        node: Any = out
+        for name in parents:
+            node = node.get(name) if isinstance(node, dict) else None
+        if isinstance(node, dict):  # a lost section is missing_key's to report
+            node.setdefault(leaf, before)
+    return out
 
 
 def missing_key(cls: type, data: Any, prefix: str = "") -> str | None:
@@ -626,6 +659,15 @@ def load_config(
     return cfg
 
 
+def load_stored(path: Path, overrides: typing.Iterable[str] = ()) -> ExperimentConfig:
+    """A config nbv wrote (an agent's ``config.yaml``), with the keys added since read as its
+    version meant them (:func:`with_added_keys`); ``overrides`` on top."""
+    data = apply_overrides(with_added_keys(_read_yaml(path)), overrides)
+    cfg = from_dict(ExperimentConfig, data)
+    validate(cfg)
+    return cfg
+
+
 def with_overrides(cfg: ExperimentConfig, *overrides: str) -> ExperimentConfig:
     """``cfg`` with ``key.path=value`` overrides applied, checked like a loaded config."""
     new = from_dict(ExperimentConfig, apply_overrides(to_dict(cfg), overrides))
@@ -691,6 +733,14 @@ def _check_sac_number(name: str, value: str, allowed: str) -> None:
         number = math.nan
     if not math.isfinite(number) or (name == "ent_coef" and number <= 0):
         raise ConfigError(f"agent.{name}: invalid value {value!r} (allowed: {allowed})")
+
+
+def selection_metric(cfg: ExperimentConfig) -> str:
+    """The validation number that picks an agent's best model (``agent.select_by``, resolved):
+    what its reward pays for, unless set."""
+    if cfg.agent.select_by != "auto":
+        return cfg.agent.select_by
+    return "fused_cdiff" if cfg.env.reward == "fused_gain" else "cdiff"
 
 
 #: The agent and the baselines of nbv.policies (a test keeps the two lists equal).

@@ -47,16 +47,18 @@ def stage_resources(cfg: ExperimentConfig, kind: str, cluster_has_gpu: bool) -> 
     """What one stage asks Ray for: ``num_cpus`` (the processes or torch threads it runs) and
     ``num_gpus``. Image sets: ``dataset.workers`` rendering processes. Classifier training and
     evaluation: ``classifier.threads`` (0, all cores, asks for 1) and one GPU when the classifier
-    runs on one. An agent: one core per environment (``agent.n_envs``) and a quarter GPU for
-    its classifier's forward passes. An evaluation and a report: one core (and the quarter GPU
-    for the evaluation)."""
+    runs on one. An agent: one core per environment (``agent.n_envs``), one more with
+    ``agent.overlap`` (its updates run beside the environments), and a quarter GPU for its
+    classifier's forward passes. An evaluation and a report: one core (and the quarter GPU for
+    the evaluation)."""
     gpu = wants_gpu(cfg.classifier.device, cluster_has_gpu)
     if kind == "images":
         return {"num_cpus": float(cfg.dataset.workers), "num_gpus": 0.0}
     if kind in ("classifier", "classifier_evaluation"):
         return {"num_cpus": float(cfg.classifier.threads or 1), "num_gpus": 1.0 if gpu else 0.0}
     if kind == "agent":
-        return {"num_cpus": float(cfg.agent.n_envs), "num_gpus": GPU_SHARE_SMALL if gpu else 0.0}
+        cpus = cfg.agent.n_envs + (1 if cfg.agent.overlap else 0)
+        return {"num_cpus": float(cpus), "num_gpus": GPU_SHARE_SMALL if gpu else 0.0}
     if kind == "evaluation":
         return {"num_cpus": 1.0, "num_gpus": GPU_SHARE_SMALL if gpu else 0.0}
     if kind == "report":
@@ -88,6 +90,8 @@ def check_fits(cfg: ExperimentConfig, nodes: list[dict[str, float]], has_gpu: bo
             for n in nodes
         ):
             most = max((n.get("CPU", 0) for n in nodes), default=0)
+            if kind == "agent" and cfg.agent.overlap:
+                key = "agent.n_envs (+1 with agent.overlap)"
             raise ConfigError(
                 f"{key}: invalid value {need['num_cpus']:g} on this cluster (allowed: at most "
                 f"{most:g}, the CPUs of its largest node (with a GPU where the stage needs one); "

@@ -105,6 +105,11 @@ class ClassifierAccuracy(JsonRecord):
         return "\n".join(lines) + "\n"
 
 
+#: ``agent.select_by`` -> the ``validation.csv`` column that picks the best model (each has
+#: its per-object columns ``<select_by>_<k>``: ``cdiff_3``, ``fused_cdiff_3``)
+SELECTION_COLUMN = {"cdiff": "mean_cdiff", "fused_cdiff": "fused_cdiff"}
+
+
 @dataclass(frozen=True)
 class TrainingSummary(JsonRecord):
     """What ``train`` returns and writes to ``training.json``."""
@@ -115,7 +120,7 @@ class TrainingSummary(JsonRecord):
     steps: int
     seconds: float
     steps_per_second_this_call: float
-    best_validation_mean_cdiff: float
+    best_validation_mean_cdiff: float  # the best model's (the row select_by picked)
     final_validation_mean_cdiff: float
     observation: str
     mode: str
@@ -123,6 +128,11 @@ class TrainingSummary(JsonRecord):
     steps_per_episode: int
     n_envs: int
     vec_env: str
+    # absent in older training.json files:
+    overlap: bool = False  # agent.overlap
+    select_by: str = "cdiff"  # what picked best_model.zip (agent.select_by, resolved)
+    best_validation_fused_cdiff: float | None = None  # the best model's, and the last row's,
+    final_validation_fused_cdiff: float | None = None  # fused decision's C_diff
 
 
 @dataclass(frozen=True)

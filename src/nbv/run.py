@@ -24,6 +24,7 @@ from nbv.config import (
     save_config,
     to_dict,
     validate,
+    with_added_keys,
     with_overrides,
 )
 from nbv.errors import ConfigError
@@ -59,7 +60,7 @@ def open_run(
                 f"{stored}: damaged or incomplete (no {lost!r}; nbv writes every key); "
                 "restore it, or start a new --run folder"
             )
-        cfg = from_dict(ExperimentConfig, data)
+        cfg = from_dict(ExperimentConfig, with_added_keys(data))
         validate(cfg)
         if config is not None or overrides:
             given = load_config(config, overrides) if config else with_overrides(cfg, *overrides)

@@ -20,20 +20,24 @@ def next_multiple(step: int, every: int) -> int:
 
 
 class Validation(BaseCallback):
-    """Every ``every`` steps: ``validate(model)`` runs the paper's validation (deterministic
-    episodes from the fixed starts). Each result is a row of ``validation.csv`` and a TensorBoard
-    scalar; a new best mean C_diff saves the model as ``best_model.zip``.
+    """Every ``every`` steps: ``run_validation(model)`` runs the paper's validation
+    (deterministic episodes from the fixed starts) and returns its numbers as a row (``mean_cdiff``
+    and ``cdiff_<k>`` per object; ``fused_cdiff`` and ``fused_cdiff_<k>``, the fused decision's
+    C_diff after the last step). Each row goes into ``validation.csv`` and TensorBoard; a new best
+    ``row[key]`` (``mean_cdiff``, or ``fused_cdiff`` with ``agent.select_by``) saves the model as
+    ``best_model.zip``.
 
     ``rows`` are the rows so far (a resumed run passes the checkpoint's); the list is shared with
-    :class:`Checkpoints`, which stores it. ``run_validation(model) -> (mean, per_object)``."""
+    :class:`Checkpoints`, which stores it."""
 
     def __init__(
         self,
-        run_validation: Callable[[Any], tuple[float, np.ndarray]],
+        run_validation: Callable[[Any], dict[str, float]],
         every: int,
         files: AgentFiles,
         rows: list[dict[str, Any]],
         log: Callable[[str], Any],
+        key: str = "mean_cdiff",
     ) -> None:
         super().__init__()
         self.run_validation = run_validation
@@ -41,7 +45,8 @@ class Validation(BaseCallback):
         self.files = files
         self.rows = rows
         self.log = log
-        self.best = max((r["mean_cdiff"] for r in rows), default=-np.inf)
+        self.key = key
+        self.best = max((r.get(key, -np.inf) for r in rows), default=-np.inf)
         self.next_due = 0
 
     def _init_callback(self) -> None:
@@ -55,26 +60,30 @@ class Validation(BaseCallback):
 
     def validate(self, model: Any) -> None:
         """Validate ``model`` now (also after ``learn()``, for the final row)."""
-        mean, per_object = self.run_validation(model)
-        self.rows.append(
-            {
-                "step": model.num_timesteps,
-                "mean_cdiff": mean,
-                **{f"cdiff_{k}": float(v) for k, v in enumerate(per_object)},
-            }
-        )
+        row = self.run_validation(model)
+        self.rows.append({"step": model.num_timesteps, **row})
         if getattr(model, "_logger", None) is not None:  # no logger before learn() (resumed, done)
-            model.logger.record("validation/mean_cdiff", mean)
-            for k, v in enumerate(per_object):
-                model.logger.record(f"validation_per_object/cdiff_{k:02d}", float(v))
+            for name, value in row.items():
+                model.logger.record(_tensorboard_tag(name), float(value))
         atomic_write_csv(self.files.validation, self.rows)
-        if mean > self.best:
-            self.best = mean
+        value = row[self.key]
+        if value > self.best:
+            self.best = value
             atomic_save_with(self.files.best, lambda p: model.save(p))
+        what = "mean C_diff" if self.key == "mean_cdiff" else "fused C_diff"
         self.log(
-            f"[{self.files.dir.name}] step {model.num_timesteps}: validation mean C_diff "
-            f"{mean:+.3f} (best {self.best:+.3f})"
+            f"[{self.files.dir.name}] step {model.num_timesteps}: validation {what} "
+            f"{value:+.3f} (best {self.best:+.3f})"
         )
+
+
+def _tensorboard_tag(column: str) -> str:
+    """``mean_cdiff`` -> ``validation/mean_cdiff``; ``cdiff_3`` -> ``validation_per_object/
+    cdiff_03`` (two digits: TensorBoard sorts the objects in order)."""
+    prefix, _, k = column.rpartition("_")
+    if not k.isdigit():
+        return f"validation/{column}"
+    return f"validation_per_object/{prefix}_{int(k):02d}"
 
 
 class Checkpoints(BaseCallback):

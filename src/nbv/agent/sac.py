@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from nbv import paper
-from nbv.config import ExperimentConfig, save_config
+from nbv.config import ExperimentConfig, save_config, selection_metric
 from nbv.env.factory import make_vec_env, vec_env_kind
 from nbv.errors import ConfigError, DataError
 from nbv.io import (
@@ -31,7 +31,7 @@ from nbv.io import (
     file_sha256,
     read_json,
 )
-from nbv.results import TrainingSummary
+from nbv.results import SELECTION_COLUMN, TrainingSummary
 from nbv.run import AgentFiles, RunLayout
 from nbv.seeding import make_rng
 
@@ -85,13 +85,18 @@ def validation_starts(cfg: ExperimentConfig, n_classes: int, path: Path) -> dict
 
 def run_validation(
     model: Any, env: Any, starts: dict[str, np.ndarray], steps: int
-) -> tuple[float, np.ndarray]:
+) -> dict[str, float]:
     """Paper: for each object, episodes of ``steps`` deterministic actions from the fixed starts;
-    the mean confidence difference of the sequence, per object and overall."""
+    the mean confidence difference of the sequence, per object (``cdiff_<k>``) and overall
+    (``mean_cdiff``). Also the C_diff of the probabilities fused over the episode after its last
+    step (``fused_cdiff``, ``fused_cdiff_<k>``): what the deployable decision would be told."""
+    from nbv.classifier.metrics import confidence_difference
+
     n = int(starts["object"].max()) + 1
     per_object: list[list[float]] = [[] for _ in range(n)]
+    fused: list[list[float]] = [[] for _ in range(n)]
     for obj, pose in zip(starts["object"], starts["pose"], strict=True):
-        obs, _ = env.reset(options={"object": int(obj), "pose": pose})
+        obs, info = env.reset(options={"object": int(obj), "pose": pose})
         cdiffs = []
         for _ in range(steps):
             action, _ = model.predict(obs, deterministic=True)
@@ -100,8 +105,17 @@ def run_validation(
             if terminated:
                 break
         per_object[int(obj)].append(float(np.mean(cdiffs)))
-    means = np.array([np.mean(v) for v in per_object])
-    return float(means.mean()), means
+        fused[int(obj)].append(
+            float(confidence_difference(info["fused_probabilities"], info["true_class"]))
+        )
+    means = [float(np.mean(v)) for v in per_object]
+    fused_means = [float(np.mean(v)) for v in fused]
+    return {
+        "mean_cdiff": float(np.mean(means)),
+        **{f"cdiff_{k}": v for k, v in enumerate(means)},
+        "fused_cdiff": float(np.mean(fused_means)),
+        **{f"fused_cdiff_{k}": v for k, v in enumerate(fused_means)},
+    }
 
 
 def hparams(cfg: ExperimentConfig) -> dict[str, Any]:
@@ -128,6 +142,7 @@ def hparams(cfg: ExperimentConfig) -> dict[str, Any]:
         "buffer_size": a.buffer_size,
         "net_arch": str(list(a.net_arch)),
         "n_envs": a.n_envs,
+        "overlap": a.overlap,
         "init_from": a.init_from or "-",
     }
 
@@ -144,12 +159,10 @@ def _validate_random_views(
     env = NextBestViewEnv(cfg, run=run, threads=1)
     try:
         policy = BASELINES["random"](env, seed=cfg.seed + 104729)
-        mean, per_object = run_validation(policy, env, starts, cfg.agent.val_steps)
+        row = run_validation(policy, env, starts, cfg.agent.val_steps)
     finally:
         env.close()
-    atomic_write_json(
-        files.validation_random, {"mean_cdiff": mean, "per_object": per_object.tolist()}
-    )
+    atomic_write_json(files.validation_random, row)
 
 
 def train(
@@ -175,6 +188,10 @@ def train(
     a = cfg.agent
     torch.set_num_threads(1)
     vec = make_vec_env(cfg, run, cfg.seed)
+    if a.overlap:
+        from nbv.agent.overlap import OverlappedVecEnv
+
+        vec = OverlappedVecEnv(vec)
     val_env = NextBestViewEnv(cfg, run=run, threads=1)
     # one list per scene mode: every agent of the mode is validated from the same starts
     starts = validation_starts(cfg, val_env.n_classes, layout.validation_starts(cfg.scene.mode))
@@ -182,6 +199,8 @@ def train(
     if not files.validation_random.exists() and cfg.env.action_mode == "absolute":
         _validate_random_views(cfg, run, starts, files)
     model = _load_or_create(cfg, files, vec, val_env.n_classes, state, init, log)
+    if a.overlap:
+        vec.during_step = model.flush
     t_start, steps_at_start = time.perf_counter(), model.num_timesteps
     seconds_before = float(state["seconds"]) if state else 0.0
     validation = Validation(
@@ -190,6 +209,7 @@ def train(
         files,
         rows,
         log,
+        key=SELECTION_COLUMN[selection_metric(cfg)],
     )
     checkpoints = Checkpoints(
         write_checkpoint,
@@ -209,6 +229,7 @@ def train(
                 tb_log_name="sac",
                 progress_bar=False,
             )
+            _flush(model)  # the last step's update, deferred with agent.overlap
         if not rows or rows[-1]["step"] != model.num_timesteps:
             validation.validate(model)
         checkpoints.save(model, at_starts=False)  # the last one: nothing resumes from it
@@ -216,6 +237,8 @@ def train(
         vec.close()
         val_env.close()
     wall = time.perf_counter() - t_start
+    # the row best_model.zip was saved at (the first with the best value, as the callback keeps)
+    best_row = next(r for r in rows if r.get(validation.key) == validation.best)
     summary = TrainingSummary(
         agent=name,
         steps=int(model.num_timesteps),
@@ -223,14 +246,18 @@ def train(
         steps_per_second_this_call=round(
             (model.num_timesteps - steps_at_start) / max(wall, 1e-9), 2
         ),
-        best_validation_mean_cdiff=validation.best,
+        best_validation_mean_cdiff=best_row["mean_cdiff"],
         final_validation_mean_cdiff=rows[-1]["mean_cdiff"],
+        select_by=selection_metric(cfg),
+        best_validation_fused_cdiff=best_row.get("fused_cdiff"),
+        final_validation_fused_cdiff=rows[-1].get("fused_cdiff"),
         observation=cfg.env.observation,
         mode=cfg.scene.mode,
         classifier=cfg.env.classifier,
         steps_per_episode=cfg.env.steps_per_episode,
         n_envs=a.n_envs,
-        vec_env=vec_env_kind(cfg) if a.n_envs > 1 else "single",
+        vec_env=vec_env_kind(cfg) if a.n_envs > 1 or a.overlap else "single",
+        overlap=a.overlap,
     )
     summary.to_json(files.training)
     return summary
@@ -293,16 +320,19 @@ def _load_or_create(
     new SAC, started from ``init``'s weights if given."""
     from stable_baselines3 import SAC
 
+    from nbv.agent.overlap import OverlappedSAC
+
+    algo = OverlappedSAC if cfg.agent.overlap else SAC  # the same SAC, its updates deferred
     name = files.dir.name
     if state is None:
-        model = SAC("MlpPolicy", vec, **sac_kwargs(cfg, n_classes, files.tensorboard))
+        model = algo("MlpPolicy", vec, **sac_kwargs(cfg, n_classes, files.tensorboard))
         if init is not None:
             model.set_parameters(str(init), exact_match=True, device=model.device)
             log(f"[{name}] initialised from {init}")
         return model
     folder = files.dir / state["folder"]
     try:
-        model = SAC.load(
+        model = algo.load(
             folder / "model.zip",
             env=vec,
             device=cfg.agent.device,
@@ -332,6 +362,13 @@ def _finished(out: Path, cfg: ExperimentConfig) -> TrainingSummary | None:
     return summary if summary.steps >= cfg.agent.total_steps else None
 
 
+def _flush(model: Any) -> None:
+    """Run the gradient steps an ``agent.overlap`` model has deferred (others defer none)."""
+    from nbv.agent.overlap import flush
+
+    flush(model)
+
+
 CHECKPOINT = "checkpoint.json"
 _CHECKPOINT_FILES = ("model.zip", "replay_buffer.npz", "generators.json")
 _BUFFER_ARRAYS = ("observations", "next_observations", "actions", "rewards", "dones", "timeouts")
@@ -344,6 +381,7 @@ def write_checkpoint(
     ``checkpoint.json`` (with their hashes) is written atomically and older folders removed."""
     import shutil
 
+    _flush(model)  # agent.overlap: the deferred update belongs to this checkpoint
     step = int(model.num_timesteps)
     folder = AgentFiles(out).checkpoint(step)
     committed = read_checkpoint(out) if (out / CHECKPOINT).exists() else None

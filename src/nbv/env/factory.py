@@ -29,7 +29,7 @@ def resolve_env_config(
     """The env's config: an agent's own (``agents/<agent>/config.yaml``: the env it was trained
     in), else ``config``, else the run's ``config.yaml`` (as every CLI command), else ``quick``;
     with ``overrides`` on top."""
-    from nbv.config import load_config, with_overrides
+    from nbv.config import load_config, load_stored, with_overrides
     from nbv.run import RunLayout
 
     if agent is not None:
@@ -45,7 +45,7 @@ def resolve_env_config(
                 f"env: agent {agent!r} has no config in {str(run)!r} ({path} is missing): "
                 f"train it first (`nbv agent train --agent {agent} --run {run}`)"
             )
-        return load_config(str(path), overrides)
+        return load_stored(path, overrides)
     if isinstance(config, ExperimentConfig):
         return with_overrides(config, *overrides) if overrides else config
     if config is None:
@@ -197,17 +197,19 @@ def make_vec_env(
     monitor: bool = True,
 ) -> Any:
     """``n`` envs (default ``agent.n_envs``), env i seeded ``seed + 1000 i``: one DummyVecEnv env,
-    or subprocesses, or a BatchedVecEnv (``kind``, default :func:`vec_env_kind`). ``classifier``
-    and ``monitor`` as in :func:`make_env_fn`."""
+    or subprocesses (``n > 1`` or ``agent.overlap``), or a BatchedVecEnv (``kind``, default
+    :func:`vec_env_kind`). ``classifier`` and ``monitor`` as in :func:`make_env_fn`."""
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor
 
     n = n or cfg.agent.n_envs
     kind = kind or vec_env_kind(cfg)
+    # agent.overlap: the env steps in a worker while this process updates, even with one env
+    subprocess = n > 1 or cfg.agent.overlap
     seeds = [seed + 1000 * i for i in range(n)]
     # one torch thread everywhere: with 2, OpenMP threads wait on each other whenever the other
     # core is busy (a SAC step became >6x slower), and the [64, 64] MLP and a batch-1 CNN forward
     # gain little from a second thread anyway (docs/PERFORMANCE.md)
-    if n > 1 and kind == "batched":
+    if subprocess and kind == "batched":
         from nbv.env import BatchedVecEnv
 
         fns = [make_env_fn(cfg, run, s, 1, deferred=True, index=i) for i, s in enumerate(seeds)]
@@ -223,4 +225,4 @@ def make_vec_env(
         make_env_fn(cfg, run, s, 1, classifier=classifier, monitor=monitor, index=i)
         for i, s in enumerate(seeds)
     ]
-    return SubprocVecEnv(fns, start_method="spawn") if n > 1 else DummyVecEnv(fns)
+    return SubprocVecEnv(fns, start_method="spawn") if subprocess else DummyVecEnv(fns)

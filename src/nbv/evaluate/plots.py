@@ -104,6 +104,7 @@ def validation_curves(run: Path) -> Path | None:
     import csv
 
     from nbv.io import read_json
+    from nbv.results import SELECTION_COLUMN
     from nbv.run import RunLayout
 
     layout = RunLayout(run)
@@ -114,31 +115,54 @@ def validation_curves(run: Path) -> Path | None:
     fig, ax = plt.subplots(figsize=(6, 3.5))
     ax.axhline(0.0, color="0.4", lw=0.8)
     references = 0
+    metrics = set()
     for files in agents:
         with files.validation.open() as fh:
             rows = list(csv.DictReader(fh))
+        # each agent's curve is the number that picks its best model (agent.select_by)
+        metric = _selection_metric(files.config)
+        if rows and SELECTION_COLUMN[metric] not in rows[0]:  # an older validation.csv
+            metric = "cdiff"
+        column = SELECTION_COLUMN[metric]
+        prefix = f"{metric}_"  # its per-object columns
+        metrics.add(metric)
         steps = [int(r["step"]) for r in rows]
-        mean = np.array([float(r["mean_cdiff"]) for r in rows])
+        mean = np.array([float(r[column]) for r in rows])
         per_object = np.array(
-            [[float(v) for k, v in r.items() if k.startswith("cdiff_")] for r in rows]
+            [[float(v) for k, v in r.items() if k.startswith(prefix)] for r in rows]
         )
-        (line,) = ax.plot(steps, mean, marker="o", ms=3, label=files.dir.name)
+        label = files.dir.name + ("" if metric == "cdiff" else f" ({metric})")
+        (line,) = ax.plot(steps, mean, marker="o", ms=3, label=label)
         if per_object.shape[1] > 1:
             se = per_object.std(axis=1, ddof=1) / np.sqrt(per_object.shape[1])
             ax.fill_between(steps, mean - se, mean + se, color=line.get_color(), alpha=0.15, lw=0)
         if files.validation_random.exists():
-            level = float(read_json(files.validation_random, "random validation")["mean_cdiff"])
-            ax.axhline(level, color=line.get_color(), ls="--", lw=1)
-            references += 1
+            random_row = read_json(files.validation_random, "random validation")
+            if column in random_row:
+                ax.axhline(float(random_row[column]), color=line.get_color(), ls="--", lw=1)
+                references += 1
     if references:
         ax.plot([], [], color="0.3", ls="--", lw=1, label="random views (same starts)")
     ax.set_xlabel("training steps")
-    ax.set_ylabel("validation mean C_diff")
+    ax.set_ylabel(
+        "validation mean C_diff"
+        if metrics == {"cdiff"}
+        else "validation C_diff (per view; fused_cdiff: fused, after the last step)"
+    )
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     path = layout.validation_figure
     _save(fig, path)
     return path
+
+
+def _selection_metric(agent_config: Path) -> str:
+    """``agent.select_by`` of an agent, from its saved config (``cdiff`` where there is none)."""
+    from nbv.config import load_stored, selection_metric
+
+    if not agent_config.is_file():  # an agent of an older nbv: picked by the per-view C_diff
+        return "cdiff"
+    return selection_metric(load_stored(agent_config))
 
 
 def accuracy_vs_actions(

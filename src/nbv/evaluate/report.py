@@ -151,14 +151,21 @@ def build_markdown(run: Path, seeds: list[Path] | None = None) -> str:
     agents = [a.training for a in layout.all_agents() if a.training.exists()]
     if agents:
         out += [
-            "| agent | classifier | mode | steps/episode | observation | steps trained | steps/s | validation mean C_diff (final / best) |",
-            "|---|---|---|---|---|---|---|---|",
+            "| agent | classifier | mode | steps/episode | observation | steps trained | steps/s | validation mean C_diff (final / best model) | fused C_diff (final / best model) | best model picked by |",
+            "|---|---|---|---|---|---|---|---|---|---|",
         ]
+
+        def pair(final: float | None, best: float | None) -> str:
+            return "-" if final is None or best is None else f"{final:+.3f} / {best:+.3f}"
+
         for f in agents:
             t = TrainingSummary.load(f)
             out.append(
                 f"| {t.agent} | {t.classifier} | {t.mode} | {t.steps_per_episode} | {t.observation} | "
-                f"{t.steps} | {t.steps_per_second_this_call} | {t.final_validation_mean_cdiff:+.3f} / {t.best_validation_mean_cdiff:+.3f} |"
+                f"{t.steps} | {t.steps_per_second_this_call} | "
+                f"{pair(t.final_validation_mean_cdiff, t.best_validation_mean_cdiff)} | "
+                f"{pair(t.final_validation_fused_cdiff, t.best_validation_fused_cdiff)} | "
+                f"{t.select_by} |"
             )
         out += ["", f"The paper trained each agent for {paper.SAC.total_steps:,} steps.", ""]
         if layout.validation_figure.exists():

@@ -1,0 +1,75 @@
+"""SAC training with the environment step and the gradient step overlapped (``agent.overlap``).
+
+stable-baselines3's off-policy loop is serial: env step t, gradient step t, env step t+1, ...
+In robot mode the env step (IK, render, classifier forward: 4-7 ms) and the [64, 64] update
+(~6 ms) each keep one core busy, so on two cores the two can run at once:
+
+- :class:`OverlappedSAC` defers each ``train()`` that ``learn()`` asks for instead of running it;
+- :class:`OverlappedVecEnv` sends the next actions to its worker processes (``step_async``),
+  runs the deferred gradient steps while the workers move, render and classify, then collects
+  the step (``step_wait``).
+
+What changes: the action of step t+1 is chosen by the policy *before* gradient step t, one
+update older than in the serial loop. Nothing else does: every update samples the same replay
+buffer (transition t is stored before its update runs), there is one update per env step, and
+the state seen by the callbacks (validation, checkpoints) is the serial loop's at the same step.
+A checkpoint runs the deferred update first (:meth:`OverlappedSAC.flush`), so a resumed run
+continues as the uninterrupted one. docs/PERFORMANCE.md has the speed and the learning curves.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+from stable_baselines3 import SAC
+from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
+from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
+
+
+class OverlappedSAC(SAC):
+    """SB3's SAC whose gradient steps run during the next env step (see the module)."""
+
+    _deferred: tuple[int, int] | None = None
+
+    def train(self, gradient_steps: int, batch_size: int = 64) -> None:
+        self.flush()  # at most one deferred call: learn() never asks twice without a step
+        self._deferred = (gradient_steps, batch_size)
+
+    def flush(self) -> None:
+        """Run the deferred gradient steps now (before a checkpoint, and after ``learn()``)."""
+        if self._deferred is not None:
+            gradient_steps, batch_size = self._deferred
+            self._deferred = None
+            super().train(gradient_steps, batch_size)
+
+    def _excluded_save_params(self) -> list[str]:
+        return [*super()._excluded_save_params(), "_deferred"]
+
+
+class OverlappedVecEnv(VecEnvWrapper):
+    """Runs ``during_step()`` between sending the actions to the workers and collecting their
+    results. ``venv`` must step in other processes (a SubprocVecEnv or BatchedVecEnv), else
+    nothing overlaps."""
+
+    def __init__(self, venv: VecEnv, during_step: Callable[[], Any] | None = None) -> None:
+        super().__init__(venv)
+        self.during_step = during_step
+
+    def reset(self) -> VecEnvObs:
+        return self.venv.reset()
+
+    def step_async(self, actions: np.ndarray) -> None:
+        self.venv.step_async(actions)
+        if self.during_step is not None:
+            self.during_step()
+
+    def step_wait(self) -> VecEnvStepReturn:
+        return self.venv.step_wait()
+
+
+def flush(model: Any) -> None:
+    """Run ``model``'s deferred gradient steps, if it defers them (any other model: nothing)."""
+    if isinstance(model, OverlappedSAC):
+        model.flush()
