@@ -32,6 +32,7 @@ def test_bench_quick_mode_produces_every_figure(tmp_path: Path):
         "training_steps_per_s_robot_1env",
         "training_steps_per_s_robot_2env_subprocess",
         "training_steps_per_s_robot_2env_batched",
+        "training_steps_per_s_robot_1env_overlapped",
         "classifier_training_images_per_s",
         "generation_images_per_s_1worker",
         "generation_images_per_s_2workers",
@@ -65,6 +66,7 @@ def test_targets_pass_and_fail_as_the_ratios_say():
         "training_steps_per_s_robot_1env": 64.0,
         "training_steps_per_s_robot_2env_subprocess": 90.0,
         "training_steps_per_s_robot_2env_batched": 80.0,
+        "training_steps_per_s_robot_1env_overlapped": 95.0,
     }
     t = targets(r, cfg)
     assert t["env_step_over_parts"]["value"] == 6.0 / 5.0 and t["env_step_over_parts"]["pass"]
@@ -77,6 +79,9 @@ def test_targets_pass_and_fail_as_the_ratios_say():
     assert not t["training_two_envs_over_one"]["pass"]  # 1.41x: the better of the two kinds
     r["training_steps_per_s_robot_2env_batched"] = 100.0
     assert targets(r, cfg)["training_two_envs_over_one"]["pass"]  # 1.56x
+    assert not t["training_overlapped_over_serial"]["pass"]  # 1.48x
+    r["training_steps_per_s_robot_1env_overlapped"] = 97.0
+    assert targets(r, cfg)["training_overlapped_over_serial"]["pass"]  # 1.52x
 
 
 def test_agreement_target_is_about_the_inference_mode_in_use():
@@ -97,6 +102,7 @@ def test_agreement_target_is_about_the_inference_mode_in_use():
         "training_steps_per_s_robot_1env": 1.0,
         "training_steps_per_s_robot_2env_subprocess": 1.0,
         "training_steps_per_s_robot_2env_batched": 1.0,
+        "training_steps_per_s_robot_1env_overlapped": 1.0,
         "agreement_fp32_vs_reference": 1.0,
         "agreement_bf16_vs_reference": 0.98,
     }

@@ -6,7 +6,8 @@
       OMP_NUM_THREADS=1 python tools/bench_training.py --run runs/standard --sbx
 
 nbv bench's training loop (:func:`nbv.bench.harness.bench_training_loop`), interleaved: without
---sbx with 1 env, 2 subprocess envs and 2 batched envs (2 updates per call); with --sbx
+--sbx with 1 env (serial, and with agent.overlap: the env in a worker while the update runs),
+2 subprocess envs and 2 batched envs (2 updates per call); with --sbx
 stable-baselines3's and SBX's SAC on 1 env, the same settings. Prints JSON; measure on an idle
 machine.
 """
@@ -30,6 +31,9 @@ def main() -> int:
     ap.add_argument("--steps", type=int, default=1000)
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--sbx", action="store_true", help="SB3 against SBX instead")
+    ap.add_argument(
+        "--overlap-only", action="store_true", help="only 1 env, serial and agent.overlap"
+    )
     args = ap.parse_args()
     from nbv.bench.harness import bench_training_loop
     from nbv.config import load_config
@@ -44,12 +48,17 @@ def main() -> int:
                 v = bench_training_loop(cfg, args.steps, args.run, "robot", 1, "subprocess", sac)
                 runs.setdefault(algo, []).append(v)
         else:
-            for key, n, kind in (
-                ("1env", 1, "subprocess"),
-                ("2env_subprocess", 2, "subprocess"),
-                ("2env_batched", 2, "batched"),
+            for key, n, kind, overlap in (
+                ("1env", 1, "subprocess", False),
+                ("1env_overlapped", 1, "subprocess", True),
+                ("2env_subprocess", 2, "subprocess", False),
+                ("2env_batched", 2, "batched", False),
             ):
-                v = bench_training_loop(cfg, args.steps, args.run, "robot", n, kind)
+                if args.overlap_only and key not in ("1env", "1env_overlapped"):
+                    continue
+                v = bench_training_loop(
+                    cfg, args.steps, args.run, "robot", n, kind, overlap=overlap
+                )
                 runs.setdefault(key, []).append(v)
         print({k: round(v[-1], 1) for k, v in runs.items()}, flush=True)
     out = {

@@ -375,24 +375,31 @@ def bench_training_loop(
     n_envs: int = 1,
     kind: str = "subprocess",
     sac: Any = None,
+    overlap: bool = False,
 ) -> float:
     """SAC training env steps/s end to end (env steps + updates), with the paper's one gradient
     update per env step: ``n_envs`` envs (``kind`` subprocess or batched, as ``agent.n_envs`` /
     ``agent.vec_env``) and ``gradient_steps = n_envs`` per call, so the envs step at once while
     the updates stay one per step. ``sac``: the SAC class (default stable-baselines3's; SBX's
-    has the same API)."""
+    has the same API). ``overlap``: as ``agent.overlap`` (the env steps in a worker while the
+    update runs; SB3's SAC only)."""
     import torch
 
     from nbv.env.factory import make_vec_env
 
-    if sac is None:
+    if overlap:
+        from nbv.agent.overlap import OverlappedSAC as sac
+        from nbv.agent.overlap import OverlappedVecEnv
+    elif sac is None:
         from stable_baselines3 import SAC as sac
 
     torch.set_num_threads(1)
-    ecfg = with_overrides(cfg, f"scene.mode={mode}")
+    ecfg = with_overrides(cfg, f"scene.mode={mode}", f"agent.overlap={str(overlap).lower()}")
     vec = make_vec_env(
         ecfg, run, 0, n=n_envs, kind=kind, classifier=_bench_classifier(ecfg, run), monitor=False
     )
+    if overlap:
+        vec = OverlappedVecEnv(vec)
     try:
         a = cfg.agent
         model = sac(
@@ -405,10 +412,14 @@ def bench_training_loop(
             device="cpu",
             seed=0,
         )
+        if overlap:
+            vec.during_step = model.flush
         model.learn(60)
         t = time.perf_counter()
         done = model.num_timesteps
         model.learn(steps, reset_num_timesteps=False)
+        if overlap:
+            model.flush()  # the last step's update, in the time
         return (model.num_timesteps - done) / (time.perf_counter() - t)
     finally:
         vec.close()
@@ -508,6 +519,9 @@ def run_bench(
         result[f"training_steps_per_s_robot_2env_{kind}"] = bench_training_loop(
             cfg, train_steps, run, "robot", 2, kind
         )
+    result["training_steps_per_s_robot_1env_overlapped"] = bench_training_loop(
+        cfg, train_steps, run, "robot", overlap=True
+    )
     log("bench: classifier training")
     result["classifier_training_images_per_s"] = bench_classifier_training(
         cfg, 64 if quick else 512
@@ -577,6 +591,14 @@ def targets(r: dict[str, Any], cfg: ExperimentConfig) -> dict[str, Any]:
             / r["training_steps_per_s_robot_1env"],
             "target": ">= 1.5",
             "about": "robot-mode SAC training steps/s, 2 envs + 2 updates per call over 1 env",
+        },
+        # the same target for agent.overlap: one env stepping in a worker while this process
+        # makes the previous step's update
+        "training_overlapped_over_serial": {
+            "value": r["training_steps_per_s_robot_1env_overlapped"]
+            / r["training_steps_per_s_robot_1env"],
+            "target": ">= 1.5",
+            "about": "robot-mode SAC training steps/s, 1 env with agent.overlap over 1 env serial",
         },
         "two_workers_over_one": {
             "value": r["generation_images_per_s_2workers"] / r["generation_images_per_s_1worker"],
