@@ -7,7 +7,10 @@ same M_pre(S_robot) and only the agent differs). In each it trains ``agent5-depl
 mode, M_pre(S_robot), 10 steps per episode, the label-free observation) from scratch, that is
 without agent 4's weights, for --steps steps, and evaluates it beside random views and the
 fixed sweep on the run's saved start poses (``nbv evaluate``; the paired interval is the
-agent minus each baseline over the same start poses).
+agent minus each baseline over the same start poses). One variant, ``paper_obs+fused_reward``,
+trains ``agent5`` instead (the paper's observation, which holds the true class's C_diff).
+``--baselines`` evaluates greedy look-ahead and the oracle (no agent) in ``--root/baselines``
+on the same starts.
 
   OMP_NUM_THREADS=1 .venv/bin/python tools/agent_variants.py --source runs/standard \\
       --root runs/variants --steps 20000
@@ -28,22 +31,43 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
 
+#: what the variants measured before the standard preset switched to env.reward=fused_gain and
+#: agent.select_by existed had (the paper's reward; every agent picked by the per-view C_diff):
+#: set, so that they mean the same today
+PAPER_REWARD = "env.reward=cdiff"
+BY_CDIFF = "agent.select_by=cdiff"
+
 #: name -> the --set overrides it adds to the preset
 VARIANTS: dict[str, list[str]] = {
-    "paper": [],  # the preset's deployable agent: refuse, no step features, per-view C_diff
-    "features": ["env.step_features=true"],
-    "closest": ["env.unreachable=closest"],
-    "fused": ["env.reward=fused_gain", "env.fuse_probabilities=true"],
-    "fused_obs": ["env.fuse_probabilities=true"],  # the fused observation alone
-    "fused_reward": ["env.reward=fused_gain"],  # the fused reward alone
+    "paper": [PAPER_REWARD],  # the paper's deployable agent: refuse, no step features, C_diff
+    "features": ["env.step_features=true", PAPER_REWARD],
+    "closest": ["env.unreachable=closest", PAPER_REWARD],
+    "fused": ["env.reward=fused_gain", "env.fuse_probabilities=true", BY_CDIFF],
+    "fused_obs": ["env.fuse_probabilities=true", PAPER_REWARD],  # the fused observation alone
+    "fused_reward": ["env.reward=fused_gain", BY_CDIFF],  # the fused reward alone
     "features+fused": [
         "env.step_features=true",
         "env.reward=fused_gain",
         "env.fuse_probabilities=true",
+        BY_CDIFF,
     ],
+    # agent5 with the paper's observation (pose + the true class's C_diff: uses the label), the
+    # fused reward as fused_reward: what the label in the observation adds
+    "paper_obs+fused_reward": ["env.reward=fused_gain", BY_CDIFF],
+    # fused_reward with the model picked by the fused decision's validation C_diff (the default
+    # agent.select_by=auto with this reward)
+    "fused_reward+fused_select": ["env.reward=fused_gain", "agent.select_by=fused_cdiff"],
+    # fused_reward trained with agent.overlap (the env in a worker while the update runs)
+    "fused_reward+overlap": ["env.reward=fused_gain", BY_CDIFF, "agent.overlap=true"],
 }
 
 AGENT = "agent5-deployable"
+#: the variants whose agent is not AGENT
+AGENTS = {"paper_obs+fused_reward": "agent5"}
+#: a run folder per seed that evaluates the baselines that look ahead (no agent): greedy and
+#: oracle, on the same starts as every variant (the starts depend on the seed and scene only)
+BASELINES = "baselines"
+BASELINE_POLICIES = ("random", "sweep", "greedy", "oracle")
 
 
 def run_variant(
@@ -66,7 +90,7 @@ def run_variant(
     layout = RunLayout(run)
     if not layout.classifiers.exists():
         shutil.copytree(RunLayout(source).classifiers, layout.classifiers)
-    agent, acfg = agent_config(cfg, AGENT)
+    agent, acfg = agent_config(cfg, AGENTS.get(name, AGENT))
     acfg = with_overrides(acfg, "agent.init_from=")  # from scratch: every variant alike
     files = layout.agent(agent)
     t0 = time.perf_counter()
@@ -76,7 +100,7 @@ def run_variant(
     summary = (
         EvalSummary.load(layout.evaluation(agent).summary)
         if layout.evaluation(agent).summary.exists()
-        else evaluate_agent(cfg, run, AGENT)
+        else evaluate_agent(cfg, run, agent)
     )
     return {
         "variant": name,
@@ -98,6 +122,27 @@ def run_variant(
         "agent_minus": summary.agent_minus_policy_fused,
         "seconds_this_call": round(time.perf_counter() - t0, 1),
     }
+
+
+def run_baselines(source: Path, root: Path, preset: str, seed: int, episodes: int) -> None:
+    """greedy and oracle (with random and the sweep, as a check that the starts are the same)
+    in a run folder of their own, under AGENT's evaluation folder; nothing is trained."""
+    from nbv.run import RunLayout, open_run
+    from nbv.study import evaluate_agent
+
+    sets = [
+        PAPER_REWARD,  # what the first ones were made with; no baseline's choice depends on it
+        f"seed={seed}",
+        f"eval.episodes_per_object={episodes}",
+        f"eval.policies=[{', '.join(BASELINE_POLICIES)}]",
+    ]
+    folder = root / BASELINES
+    run, cfg = open_run(folder, preset if not folder.exists() else None, sets)
+    layout = RunLayout(run)
+    if not layout.classifiers.exists():
+        shutil.copytree(RunLayout(source).classifiers, layout.classifiers)
+    if not layout.evaluation(AGENT).summary.exists():
+        evaluate_agent(cfg, run, AGENT)
 
 
 def markdown(results: list[dict]) -> str:
@@ -166,14 +211,16 @@ def summary(roots: list[Path]) -> str:
         + " | refused | new views |",
         "|---|---|---|" + "---|" * (len(KS) + 3 + 2 * len(DIFF_KS)),
     ]
-    for name in VARIANTS:
-        runs = [r / name for r in roots if RunLayout(r / name).evaluation(AGENT).summary.exists()]
+    rows = [(name, AGENTS.get(name, AGENT), ("agent", "random", "sweep")) for name in VARIANTS]
+    rows.append((BASELINES, AGENT, BASELINE_POLICIES))
+    for name, agent, policies in rows:
+        runs = [r / name for r in roots if RunLayout(r / name).evaluation(agent).summary.exists()]
         if not runs:
             continue
-        for policy in ("agent", "random", "sweep"):
+        for policy in policies:
             per: dict[str, list[float]] = {}
             for run in runs:
-                files = RunLayout(run).evaluation(AGENT)
+                files = RunLayout(run).evaluation(agent)
                 m = load_policy_metrics(files.metrics(policy))
                 av = m["accuracy_vs_actions"]
                 for k in KS:
@@ -194,7 +241,8 @@ def summary(roots: list[Path]) -> str:
                 for k in DIFF_KS
             ]
             lines.append(
-                f"| {name} | {'learned' if policy == 'agent' else policy} | {len(runs)} | "
+                f"| {name} | {agent + ' (learned)' if policy == 'agent' else policy} | "
+                f"{len(runs)} | "
                 + " | ".join(_mean_ci(per[f"f{k}"]) for k in KS)
                 + f" | {_mean_ci(per['mc'])} | "
                 + " | ".join(diffs)
@@ -219,7 +267,7 @@ def validation_figure(roots: list[Path], out: Path) -> None:
     seen: set[str] = set()
     for root in roots:
         for name in VARIANTS:
-            path = root / name / "agents" / AGENT / "validation.csv"
+            path = root / name / "agents" / AGENTS.get(name, AGENT) / "validation.csv"
             if not path.exists():
                 continue
             with path.open() as fh:
@@ -236,7 +284,7 @@ def validation_figure(roots: list[Path], out: Path) -> None:
             seen.add(name)
     ax.set_xlabel("training steps")
     ax.set_ylabel("validation mean C_diff (per view)")
-    ax.set_title(f"{AGENT}, one line per seed", fontsize=9)
+    ax.set_title(f"{AGENT} (paper_obs+fused_reward: agent5), one line per seed", fontsize=9)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
@@ -253,6 +301,11 @@ def main() -> int:
     ap.add_argument("--steps", type=int, default=20000)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--episodes", type=int, default=10, help="evaluation starts per object")
+    ap.add_argument(
+        "--baselines",
+        action="store_true",
+        help=f"also evaluate {', '.join(BASELINE_POLICIES)} in --root/{BASELINES} (no agent)",
+    )
     ap.add_argument(
         "--figure",
         nargs="+",
@@ -282,6 +335,9 @@ def main() -> int:
         )
         out.write_text(json.dumps(results, indent=1))
         (args.root / "results.md").write_text(markdown(results))
+    if args.baselines:
+        print(f"== {BASELINES} ({', '.join(BASELINE_POLICIES)})", flush=True)
+        run_baselines(args.source, args.root, args.preset, args.seed, args.episodes)
     print(markdown(results))
     return 0
 

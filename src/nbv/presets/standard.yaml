@@ -3,6 +3,11 @@
 # in an afternoon. Labelled "standard" in every output: the hand view as in quick, at 64 px;
 # 800 poses per class (paper 2000), a half-width BasicNet for 10 epochs (paper 200), 50k SAC
 # steps per agent (paper 900k), 10 evaluation start poses per object (paper 1000).
+# Unlike the paper, the agents are paid for what a view adds to the fused decision
+# (env.reward: fused_gain; the label in the reward only) and their best model is picked by the
+# fused decision's validation C_diff (agent.select_by: auto): with the paper's per-view reward
+# the deployable robot-mode agent did not beat random views (docs/RESULTS.md, "Agents that
+# learn"). `--set env.reward=cdiff` gives the paper's reward at this scale.
 name: standard
 scene:
   camera:
@@ -19,6 +24,8 @@ classifier:
   lr_step_epochs: 5
   patience: 0  # no early stopping: the first epochs' validation accuracy is too noisy (docs/CLASSIFIER.md)
   finetune_epochs: 6
+env:
+  reward: fused_gain
 agent:
   total_steps: 50000
   learning_starts: 1000
