@@ -144,11 +144,9 @@ def validation_curves(run: Path) -> Path | None:
     if references:
         ax.plot([], [], color="0.3", ls="--", lw=1, label="random views (same starts)")
     ax.set_xlabel("training steps")
-    ax.set_ylabel(
-        "validation mean C_diff"
-        if metrics == {"cdiff"}
-        else "validation C_diff (per view; fused_cdiff: fused, after the last step)"
-    )
+    labels = {"cdiff": "validation mean C_diff", "fused_cdiff": "validation fused C_diff"}
+    # one kind of curve: its name; both (agents picked differently): the legend says which
+    ax.set_ylabel(labels[next(iter(metrics))] if len(metrics) == 1 else "validation C_diff")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     path = layout.validation_figure
