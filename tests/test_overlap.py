@@ -34,17 +34,14 @@ class Recorder(VecEnvWrapper):
 
 
 def _model(events: list[str]) -> OverlappedSAC:
+    class Logged(OverlappedSAC):
+        def flush(self) -> None:  # what learn() has the env run during each step
+            if self._deferred is not None:
+                events.append("update")
+            super().flush()
+
     vec = OverlappedVecEnv(Recorder(DummyVecEnv([lambda: gym.make("Pendulum-v1")]), events))
-    model = OverlappedSAC("MlpPolicy", vec, learning_starts=5, batch_size=8, seed=0, device="cpu")
-    train = model.flush
-
-    def logged() -> None:
-        if model._deferred is not None:
-            events.append("update")
-        train()
-
-    vec.during_step = logged
-    return model
+    return Logged("MlpPolicy", vec, learning_starts=5, batch_size=8, seed=0, device="cpu")
 
 
 def test_each_update_runs_between_sending_the_next_step_and_collecting_it():

@@ -30,9 +30,17 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepR
 
 
 class OverlappedSAC(SAC):
-    """SB3's SAC whose gradient steps run during the next env step (see the module)."""
+    """SB3's SAC whose gradient steps run during the next env step (see the module). Its env is
+    an :class:`OverlappedVecEnv` (``make_vec_env`` makes one with ``agent.overlap``); each
+    ``learn()`` has it run the deferred steps."""
 
     _deferred: tuple[int, int] | None = None
+
+    def _setup_learn(self, *args: Any, **kwargs: Any) -> Any:
+        out = super()._setup_learn(*args, **kwargs)
+        if isinstance(self.env, OverlappedVecEnv):
+            self.env.during_step = self.flush
+        return out
 
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
         self.flush()  # at most one deferred call: learn() never asks twice without a step
@@ -50,9 +58,9 @@ class OverlappedSAC(SAC):
 
 
 class OverlappedVecEnv(VecEnvWrapper):
-    """Runs ``during_step()`` between sending the actions to the workers and collecting their
-    results. ``venv`` must step in other processes (a SubprocVecEnv or BatchedVecEnv), else
-    nothing overlaps."""
+    """Runs ``during_step()`` (set by :class:`OverlappedSAC`) between sending the actions to the
+    workers and collecting their results. ``venv`` must step in other processes (a
+    SubprocVecEnv or BatchedVecEnv), else nothing overlaps."""
 
     def __init__(self, venv: VecEnv, during_step: Callable[[], Any] | None = None) -> None:
         super().__init__(venv)

@@ -188,10 +188,6 @@ def train(
     a = cfg.agent
     torch.set_num_threads(1)
     vec = make_vec_env(cfg, run, cfg.seed)
-    if a.overlap:
-        from nbv.agent.overlap import OverlappedVecEnv
-
-        vec = OverlappedVecEnv(vec)
     val_env = NextBestViewEnv(cfg, run=run, threads=1)
     # one list per scene mode: every agent of the mode is validated from the same starts
     starts = validation_starts(cfg, val_env.n_classes, layout.validation_starts(cfg.scene.mode))
@@ -199,8 +195,6 @@ def train(
     if not files.validation_random.exists() and cfg.env.action_mode == "absolute":
         _validate_random_views(cfg, run, starts, files)
     model = _load_or_create(cfg, files, vec, val_env.n_classes, state, init, log)
-    if a.overlap:
-        vec.during_step = model.flush
     t_start, steps_at_start = time.perf_counter(), model.num_timesteps
     seconds_before = float(state["seconds"]) if state else 0.0
     validation = Validation(

@@ -389,7 +389,6 @@ def bench_training_loop(
 
     if overlap:
         from nbv.agent.overlap import OverlappedSAC as sac
-        from nbv.agent.overlap import OverlappedVecEnv
     elif sac is None:
         from stable_baselines3 import SAC as sac
 
@@ -398,8 +397,6 @@ def bench_training_loop(
     vec = make_vec_env(
         ecfg, run, 0, n=n_envs, kind=kind, classifier=_bench_classifier(ecfg, run), monitor=False
     )
-    if overlap:
-        vec = OverlappedVecEnv(vec)
     try:
         a = cfg.agent
         model = sac(
@@ -412,8 +409,6 @@ def bench_training_loop(
             device="cpu",
             seed=0,
         )
-        if overlap:
-            vec.during_step = model.flush
         model.learn(60)
         t = time.perf_counter()
         done = model.num_timesteps

@@ -198,7 +198,8 @@ def make_vec_env(
 ) -> Any:
     """``n`` envs (default ``agent.n_envs``), env i seeded ``seed + 1000 i``: one DummyVecEnv env,
     or subprocesses (``n > 1`` or ``agent.overlap``), or a BatchedVecEnv (``kind``, default
-    :func:`vec_env_kind`). ``classifier`` and ``monitor`` as in :func:`make_env_fn`."""
+    :func:`vec_env_kind`); with ``agent.overlap`` in an :class:`~nbv.agent.overlap.
+    OverlappedVecEnv`. ``classifier`` and ``monitor`` as in :func:`make_env_fn`."""
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor
 
     n = n or cfg.agent.n_envs
@@ -209,6 +210,7 @@ def make_vec_env(
     # one torch thread everywhere: with 2, OpenMP threads wait on each other whenever the other
     # core is busy (a SAC step became >6x slower), and the [64, 64] MLP and a batch-1 CNN forward
     # gain little from a second thread anyway (docs/PERFORMANCE.md)
+    vec: Any
     if subprocess and kind == "batched":
         from nbv.env import BatchedVecEnv
 
@@ -220,9 +222,15 @@ def make_vec_env(
         names = ObjectSet.from_config(cfg.scene.objects).names
         check_classifier_fits(cfg, model, names, run, None if classifier is None else model)
         vec = BatchedVecEnv(fns, model)
-        return VecMonitor(vec) if monitor else vec
-    fns = [
-        make_env_fn(cfg, run, s, 1, classifier=classifier, monitor=monitor, index=i)
-        for i, s in enumerate(seeds)
-    ]
-    return SubprocVecEnv(fns, start_method="spawn") if subprocess else DummyVecEnv(fns)
+        vec = VecMonitor(vec) if monitor else vec
+    else:
+        fns = [
+            make_env_fn(cfg, run, s, 1, classifier=classifier, monitor=monitor, index=i)
+            for i, s in enumerate(seeds)
+        ]
+        vec = SubprocVecEnv(fns, start_method="spawn") if subprocess else DummyVecEnv(fns)
+    if cfg.agent.overlap:  # its OverlappedSAC runs the updates while the workers step
+        from nbv.agent.overlap import OverlappedVecEnv
+
+        vec = OverlappedVecEnv(vec)
+    return vec
