@@ -29,7 +29,7 @@ from typing import Any
 from nbv.config import ExperimentConfig
 from nbv.errors import ConfigError, DataError, NbvError, first_line
 from nbv.run import RunLayout, RunLock, open_run
-from nbv.study import Task, log, run_task, seed_run, study_tasks
+from nbv.study import Task, log, ready_tasks, run_task, seed_run, study_tasks
 
 #: how often Ray runs a task again after its worker process died or its node was lost
 RETRIES = 3
@@ -187,9 +187,9 @@ def submission_order(tasks: list[Task]) -> list[Task]:
     """``tasks`` with each one after the tasks it reads from (among those listed), in list
     order otherwise: Ray is handed a task's dependencies as results, so they must exist first."""
     known = {t.name for t in tasks}
-    waiting, order, placed = list(tasks), [], set()
+    waiting, order, placed = list(tasks), [], set[str]()
     while waiting:
-        ready = [t for t in waiting if all(n in placed or n not in known for n in t.needs)]
+        ready = ready_tasks(waiting, placed, known)
         if not ready:
             raise ValueError(f"tasks wait for each other: {[t.name for t in waiting]}")
         for task in ready:

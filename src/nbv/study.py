@@ -477,6 +477,12 @@ def study_tasks(cfg: ExperimentConfig) -> list[Task]:
     return tasks
 
 
+def ready_tasks(tasks: list[Task], done: set[str], known: set[str]) -> list[Task]:
+    """Those of ``tasks`` whose needs are all ``done`` (a need outside ``known``, the tasks
+    being run, is taken as done already)."""
+    return [t for t in tasks if all(n in done or n not in known for n in t.needs)]
+
+
 def run_task(cfg: ExperimentConfig, run: Path, task: Task) -> None:
     """Run one stage (in this process, in a ``--jobs`` worker or in a Ray task)."""
     if task.kind == "images":
@@ -539,7 +545,7 @@ def run_tasks(
     pool = ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"))
     try:
         while pending or running:
-            for task in [t for t in pending if all(n in done or n not in known for n in t.needs)]:
+            for task in ready_tasks(pending, done, known):
                 if len(running) >= jobs:
                     break
                 pending.remove(task)
