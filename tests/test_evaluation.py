@@ -201,3 +201,56 @@ def test_what_each_policy_knows():
     assert knowledge("oracle").label_in_choice and knowledge("oracle").simulator_look_ahead
     assert knowledge("greedy").simulator_look_ahead and not knowledge("greedy").deployable
     assert all(knowledge(n).deployable for n in ("start_only", "random", "sweep"))
+
+
+def _fake_evaluation(run, curves: dict[str, list[float]]) -> None:
+    """An evaluation folder of agent ``a5`` with the given fused-accuracy curves per policy."""
+    from nbv.io import atomic_write_json
+    from nbv.results import EvalSummary
+    from nbv.run import RunLayout
+
+    files = RunLayout(run).evaluation("a5")
+    for policy, curve in curves.items():
+        atomic_write_json(files.metrics(policy), {"accuracy_vs_actions": {"fused": curve}})
+    EvalSummary(
+        agent="a5",
+        preset="tiny",
+        mode="robot",
+        classifier="robot_pre",
+        observation="deployable",
+        episodes_per_object=1,
+        steps=len(next(iter(curves.values()))) - 1,
+        greedy_candidates=2,
+        policies={p: {} for p in curves},
+        agent_minus_policy_fused={},
+    ).to_json(files.summary)
+
+
+def test_seed_table_gives_each_seeds_paired_difference_and_a_t_interval(tmp_path):
+    from scipy import stats
+
+    from nbv.evaluate.report import seed_table
+
+    agent = [0.5, 0.6, 0.7, 0.8]  # after k = 0..3 actions
+    random_by_seed = ([0.5, 0.5, 0.5, 0.6], [0.5, 0.4, 0.6, 0.7], [0.5, 0.6, 0.5, 0.5])
+    runs = []
+    for seed, rand in enumerate(random_by_seed):
+        runs.append(tmp_path / f"s{seed}")
+        _fake_evaluation(runs[-1], {"agent": agent, "random": rand})
+    lines = seed_table(runs)
+    at = next(i for i, line in enumerate(lines) if line.startswith("| agent | minus"))
+    assert lines[at].endswith("| k = 1 | k = 2 | k = 3 |")  # steps = 3: SEED_KS up to it
+    row = next(line for line in lines[at:] if line.startswith("| a5 | random |"))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[2] == "3"
+    # k = 1: +10, +20, +0 points; mean +10, t-interval 10 -+ t(2) * 10 / sqrt(3)
+    half = stats.t.ppf(0.975, 2) * 10 / np.sqrt(3)
+    assert cells[3] == f"+10.0, +20.0, +0.0: +10.0 [{10 - half:+.1f}, {10 + half:+.1f}]"
+    # k = 2: +20, +10, +20 points: the interval is above zero, so it is bold
+    assert cells[4].startswith("+20.0, +10.0, +20.0: **+16.7 [")
+    acc = next(line for line in lines if line.startswith("| a5 | agent |"))
+    assert "| 3 | 60.0 [60.0, 60.0] |" in acc  # the same curve in every run: no spread
+    # one run: each value, no interval
+    one = seed_table(runs[:1])
+    assert "| a5 | random | 1 | 50.0 | 50.0 | 60.0 |" in one
+    assert "| a5 | random | 1 | +10.0 | +20.0 | +20.0 |" in one

@@ -69,34 +69,116 @@ def _class_names(run: Path) -> list[str]:
     return ImageSetManifest.load(path).class_names if path.exists() else []
 
 
-def seed_table(runs: list[Path]) -> list[str]:
-    """Label-free accuracy (fused, after all actions) per agent and policy across runs that differ
-    only in their seed: mean and a 95 % t-interval over the runs."""
+#: the numbers of actions the across-seed tables show (those that a study's episodes have)
+SEED_KS = (1, 2, 3, 5, 10)
+
+
+def _t_interval(values: list[float]) -> tuple[float, float, float] | None:
+    """Mean and 95 % t-interval over seeds (None for the interval with one value)."""
     from scipy import stats
 
-    by_key: dict[tuple[str, str], list[float]] = {}
+    v = np.asarray(values, dtype=np.float64)
+    if len(v) < 2:
+        return None
+    half = stats.t.ppf(0.975, len(v) - 1) * v.std(ddof=1) / np.sqrt(len(v))
+    return float(v.mean()), float(v.mean() - half), float(v.mean() + half)
+
+
+def _fused_curves(runs: list[Path]) -> dict[str, dict[str, list[list[float]]]]:
+    """agent -> policy -> one fused-accuracy curve (after k = 0..T actions) per run, in run
+    order; a run whose evaluation lacks the policy gives no curve for it."""
+    out: dict[str, dict[str, list[list[float]]]] = {}
     for r in runs:
         for files in RunLayout(r).all_evaluations():
             if not files.summary.exists():
                 continue
             s = EvalSummary.load(files.summary)
-            for policy, h in s.policies.items():
-                by_key.setdefault((s.agent, policy), []).append(h["accuracy_fused"])
+            for policy in s.policies:
+                path = files.metrics(policy)
+                if path.exists():
+                    curve = load_policy_metrics(path)["accuracy_vs_actions"]["fused"]
+                    out.setdefault(s.agent, {}).setdefault(policy, []).append(curve)
+    return out
+
+
+def _paired_curves(runs: list[Path]) -> dict[str, dict[str, list[list[float]]]]:
+    """agent -> policy -> per run, the agent's fused accuracy minus the policy's after each k:
+    the same start poses in a run, so the difference of accuracies is the mean paired
+    difference. Only runs that evaluated both."""
+    out: dict[str, dict[str, list[list[float]]]] = {}
+    for r in runs:
+        for files in RunLayout(r).all_evaluations():
+            if not (files.summary.exists() and files.metrics("agent").exists()):
+                continue
+            s = EvalSummary.load(files.summary)
+            mine = load_policy_metrics(files.metrics("agent"))["accuracy_vs_actions"]["fused"]
+            for policy in s.policies:
+                if policy != "agent" and files.metrics(policy).exists():
+                    theirs = load_policy_metrics(files.metrics(policy))
+                    diff = [a - b for a, b in zip(mine, theirs["accuracy_vs_actions"]["fused"])]
+                    out.setdefault(s.agent, {}).setdefault(policy, []).append(diff)
+    return out
+
+
+def _ks(curves: list[list[float]]) -> list[int]:
+    steps = min(len(c) for c in curves) - 1
+    return [k for k in SEED_KS if k < steps] + [steps]
+
+
+def seed_table(runs: list[Path]) -> list[str]:
+    """Across runs that differ only in their seed: each agent's and policy's label-free (fused)
+    accuracy after k actions, and each agent minus every other policy of its evaluation, paired
+    on each run's start poses; each seed's value, the mean and a 95 % t-interval over the runs."""
+    acc = _fused_curves(runs)
+    diffs = _paired_curves(runs)
+    if not acc:
+        return ["No evaluation in these runs yet.", ""]
+    ks = _ks([c for by_policy in acc.values() for cs in by_policy.values() for c in cs])
+    head = " | ".join(f"k = {k}" for k in ks)
+    rule = "|".join("---" for _ in ks)
     lines = [
-        f"Accuracy % after all actions, fused probabilities (label-free), over {len(runs)} runs "
-        "(seeds): mean [95 % t-interval].",
+        f"Accuracy % after k actions, fused probabilities (label-free), over {len(runs)} runs "
+        "(seeds): mean [95 % t-interval over the runs].",
         "",
-        "| agent | policy | runs | mean [95 % CI] |",
-        "|---|---|---|---|",
+        f"| agent | policy | runs | {head} |",
+        f"|---|---|---|{rule}|",
     ]
-    for (agent, policy), vals in sorted(by_key.items()):
-        v = np.array(vals)
-        if len(v) > 1:
-            half = stats.t.ppf(0.975, len(v) - 1) * v.std(ddof=1) / np.sqrt(len(v))
-            cell = f"{100 * v.mean():.1f} [{100 * (v.mean() - half):.1f}, {100 * (v.mean() + half):.1f}]"
-        else:
-            cell = f"{100 * v.mean():.1f}"
-        lines.append(f"| {agent} | {policy} | {len(v)} | {cell} |")
+    for agent, by_policy in sorted(acc.items()):
+        for policy, curves in sorted(by_policy.items()):
+            cells = []
+            for k in ks:
+                vals = [c[k] for c in curves]
+                ci = _t_interval(vals)
+                cells.append(
+                    f"{100 * np.mean(vals):.1f}"
+                    if ci is None
+                    else f"{100 * ci[0]:.1f} [{100 * ci[1]:.1f}, {100 * ci[2]:.1f}]"
+                )
+            lines.append(f"| {agent} | {policy} | {len(curves)} | {' | '.join(cells)} |")
+    if diffs:
+        lines += [
+            "",
+            "The agent minus each other policy of its evaluation, points of fused accuracy after "
+            "k actions, paired on each run's start poses: each run's difference (in the order "
+            "the runs were given), then mean [95 % t-interval over the runs]; **bold**: the "
+            "interval is above zero.",
+            "",
+            f"| agent | minus | runs | {head} |",
+            f"|---|---|---|{rule}|",
+        ]
+        for agent, by_policy in sorted(diffs.items()):
+            for policy, curves in sorted(by_policy.items()):
+                cells = []
+                for k in ks:
+                    vals = [c[k] for c in curves]
+                    each = ", ".join(f"{100 * v:+.1f}" for v in vals)
+                    ci = _t_interval(vals)
+                    if ci is None:
+                        cells.append(each)
+                        continue
+                    cell = f"{100 * ci[0]:+.1f} [{100 * ci[1]:+.1f}, {100 * ci[2]:+.1f}]"
+                    cells.append(f"{each}: " + (f"**{cell}**" if ci[1] > 0 else cell))
+                lines.append(f"| {agent} | {policy} | {len(curves)} | {' | '.join(cells)} |")
     return lines + [""]
 
 
