@@ -114,8 +114,8 @@ def _paired_curves(runs: list[Path]) -> dict[str, dict[str, list[list[float]]]]:
             mine = load_policy_metrics(files.metrics("agent"))["accuracy_vs_actions"]["fused"]
             for policy in s.policies:
                 if policy != "agent" and files.metrics(policy).exists():
-                    theirs = load_policy_metrics(files.metrics(policy))
-                    diff = [a - b for a, b in zip(mine, theirs["accuracy_vs_actions"]["fused"])]
+                    theirs = load_policy_metrics(files.metrics(policy))["accuracy_vs_actions"]
+                    diff = [a - b for a, b in zip(mine, theirs["fused"], strict=True)]
                     out.setdefault(s.agent, {}).setdefault(policy, []).append(diff)
     return out
 
