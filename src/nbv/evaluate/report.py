@@ -125,6 +125,35 @@ def _ks(curves: list[list[float]]) -> list[int]:
     return [k for k in SEED_KS if k < steps] + [steps]
 
 
+def _level_cell(vals: list[float]) -> str:
+    ci = _t_interval(vals)
+    if ci is None:
+        return f"{100 * np.mean(vals):.1f}"
+    return f"{100 * ci[0]:.1f} [{100 * ci[1]:.1f}, {100 * ci[2]:.1f}]"
+
+
+def _difference_cell(vals: list[float]) -> str:
+    each = ", ".join(f"{100 * v:+.1f}" for v in vals)
+    ci = _t_interval(vals)
+    if ci is None:
+        return each
+    cell = f"{100 * ci[0]:+.1f} [{100 * ci[1]:+.1f}, {100 * ci[2]:+.1f}]"
+    return f"{each}: " + (f"**{cell}**" if ci[1] > 0 else cell)
+
+
+def _seed_rows(
+    curves: dict[str, dict[str, list[list[float]]]], ks: list[int], cell: Any
+) -> list[str]:
+    """One table row per agent and policy: the runs' values after each k, made into a cell."""
+    return [
+        f"| {agent} | {policy} | {len(cs)} | "
+        + " | ".join(cell([c[k] for c in cs]) for k in ks)
+        + " |"
+        for agent, by_policy in sorted(curves.items())
+        for policy, cs in sorted(by_policy.items())
+    ]
+
+
 def seed_table(runs: list[Path]) -> list[str]:
     """Across runs that differ only in their seed: each agent's and policy's label-free (fused)
     accuracy after k actions, and each agent minus every other policy of its evaluation, paired
@@ -142,19 +171,8 @@ def seed_table(runs: list[Path]) -> list[str]:
         "",
         f"| agent | policy | runs | {head} |",
         f"|---|---|---|{rule}|",
+        *_seed_rows(acc, ks, _level_cell),
     ]
-    for agent, by_policy in sorted(acc.items()):
-        for policy, curves in sorted(by_policy.items()):
-            cells = []
-            for k in ks:
-                vals = [c[k] for c in curves]
-                ci = _t_interval(vals)
-                cells.append(
-                    f"{100 * np.mean(vals):.1f}"
-                    if ci is None
-                    else f"{100 * ci[0]:.1f} [{100 * ci[1]:.1f}, {100 * ci[2]:.1f}]"
-                )
-            lines.append(f"| {agent} | {policy} | {len(curves)} | {' | '.join(cells)} |")
     if diffs:
         lines += [
             "",
@@ -165,20 +183,8 @@ def seed_table(runs: list[Path]) -> list[str]:
             "",
             f"| agent | minus | runs | {head} |",
             f"|---|---|---|{rule}|",
+            *_seed_rows(diffs, ks, _difference_cell),
         ]
-        for agent, by_policy in sorted(diffs.items()):
-            for policy, curves in sorted(by_policy.items()):
-                cells = []
-                for k in ks:
-                    vals = [c[k] for c in curves]
-                    each = ", ".join(f"{100 * v:+.1f}" for v in vals)
-                    ci = _t_interval(vals)
-                    if ci is None:
-                        cells.append(each)
-                        continue
-                    cell = f"{100 * ci[0]:+.1f} [{100 * ci[1]:+.1f}, {100 * ci[2]:+.1f}]"
-                    cells.append(f"{each}: " + (f"**{cell}**" if ci[1] > 0 else cell))
-                lines.append(f"| {agent} | {policy} | {len(curves)} | {' | '.join(cells)} |")
     return lines + [""]
 
 
