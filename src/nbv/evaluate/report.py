@@ -6,6 +6,7 @@ from __future__ import annotations
 import base64
 import html
 import re
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -84,11 +85,12 @@ def _t_interval(values: list[float]) -> tuple[float, float, float] | None:
     return float(v.mean()), float(v.mean() - half), float(v.mean() + half)
 
 
-def _fused_curves(runs: list[Path]) -> dict[str, dict[str, list[list[float]]]]:
-    """agent -> policy -> one fused-accuracy curve (after k = 0..T actions) per run, in run
-    order; a run whose evaluation lacks the policy gives no curve for it."""
-    out: dict[str, dict[str, list[list[float]]]] = {}
+def _fused_curves(runs: list[Path]) -> list[dict[str, dict[str, list[float]]]]:
+    """Per run: agent -> policy -> its fused-accuracy curve (after k = 0..T actions), each
+    evaluation's metrics read once."""
+    out: list[dict[str, dict[str, list[float]]]] = []
     for r in runs:
+        by_agent: dict[str, dict[str, list[float]]] = {}
         for files in RunLayout(r).all_evaluations():
             if not files.summary.exists():
                 continue
@@ -97,27 +99,41 @@ def _fused_curves(runs: list[Path]) -> dict[str, dict[str, list[list[float]]]]:
                 path = files.metrics(policy)
                 if path.exists():
                     curve = load_policy_metrics(path)["accuracy_vs_actions"]["fused"]
-                    out.setdefault(s.agent, {}).setdefault(policy, []).append(curve)
+                    by_agent.setdefault(s.agent, {})[policy] = curve
+        out.append(by_agent)
     return out
 
 
-def _paired_curves(runs: list[Path]) -> dict[str, dict[str, list[list[float]]]]:
-    """agent -> policy -> per run, the agent's fused accuracy minus the policy's after each k:
-    the same start poses in a run, so the difference of accuracies is the mean paired
-    difference. Only runs that evaluated both."""
+def _across_runs(
+    per_run: list[dict[str, dict[str, list[float]]]],
+) -> dict[str, dict[str, list[list[float]]]]:
+    """agent -> policy -> the curves of the runs that have it, in run order."""
     out: dict[str, dict[str, list[list[float]]]] = {}
-    for r in runs:
-        for files in RunLayout(r).all_evaluations():
-            if not (files.summary.exists() and files.metrics("agent").exists()):
-                continue
-            s = EvalSummary.load(files.summary)
-            mine = load_policy_metrics(files.metrics("agent"))["accuracy_vs_actions"]["fused"]
-            for policy in s.policies:
-                if policy != "agent" and files.metrics(policy).exists():
-                    theirs = load_policy_metrics(files.metrics(policy))["accuracy_vs_actions"]
-                    diff = [a - b for a, b in zip(mine, theirs["fused"], strict=True)]
-                    out.setdefault(s.agent, {}).setdefault(policy, []).append(diff)
+    for by_agent in per_run:
+        for agent, by_policy in by_agent.items():
+            for policy, curve in by_policy.items():
+                out.setdefault(agent, {}).setdefault(policy, []).append(curve)
     return out
+
+
+def _paired(
+    per_run: list[dict[str, dict[str, list[float]]]],
+) -> list[dict[str, dict[str, list[float]]]]:
+    """Per run: agent -> policy -> the agent's fused accuracy minus the policy's after each k.
+    One evaluation has the same start poses for all its policies, so the difference of the
+    accuracies is the mean paired difference. Only evaluations that have the agent."""
+    return [
+        {
+            agent: {
+                policy: [a - b for a, b in zip(by_policy["agent"], curve, strict=True)]
+                for policy, curve in by_policy.items()
+                if policy != "agent"
+            }
+            for agent, by_policy in by_agent.items()
+            if "agent" in by_policy
+        }
+        for by_agent in per_run
+    ]
 
 
 def _ks(curves: list[list[float]]) -> list[int]:
@@ -142,7 +158,9 @@ def _difference_cell(vals: list[float]) -> str:
 
 
 def _seed_rows(
-    curves: dict[str, dict[str, list[list[float]]]], ks: list[int], cell: Any
+    curves: dict[str, dict[str, list[list[float]]]],
+    ks: list[int],
+    cell: Callable[[list[float]], str],
 ) -> list[str]:
     """One table row per agent and policy: the runs' values after each k, made into a cell."""
     return [
@@ -158,8 +176,9 @@ def seed_table(runs: list[Path]) -> list[str]:
     """Across runs that differ only in their seed: each agent's and policy's label-free (fused)
     accuracy after k actions, and each agent minus every other policy of its evaluation, paired
     on each run's start poses; each seed's value, the mean and a 95 % t-interval over the runs."""
-    acc = _fused_curves(runs)
-    diffs = _paired_curves(runs)
+    per_run = _fused_curves(runs)
+    acc = _across_runs(per_run)
+    diffs = _across_runs(_paired(per_run))
     if not acc:
         return ["No evaluation in these runs yet.", ""]
     ks = _ks([c for by_policy in acc.values() for cs in by_policy.values() for c in cs])
