@@ -453,17 +453,19 @@ def test_report_across_seeds_needs_the_same_study(tiny_run: Path, tmp_path: Path
 
     import yaml
 
+    run = str(tiny_run)
+    if not (tiny_run / "eval").exists():  # run alone, not after the tests that evaluate agent4
+        if not (tiny_run / "agents" / "agent4" / "best_model.zip").exists():
+            assert main(["agent", "train", "--agent", "agent4", "--run", run]) == 0
+        assert main(["evaluate", "--agent", "agent4", "--run", run]) == 0
     other = tmp_path / "seed1"
     shutil.copytree(tiny_run, other)
     cfg = yaml.safe_load((other / "config.yaml").read_text())
     (other / "config.yaml").write_text(yaml.safe_dump({**cfg, "seed": 1}))
-    if not (tiny_run / "eval").exists():
-        assert main(["evaluate", "--agent", "agent4", "--run", str(tiny_run)]) == 0
-        shutil.copytree(tiny_run / "eval", other / "eval", dirs_exist_ok=True)
-    assert main(["report", "--run", str(tiny_run), "--seeds", str(other)]) == 0
+    assert main(["report", "--run", run, "--seeds", str(other)]) == 0
     assert "Across seeds" in (tiny_run / "report.md").read_text()
     (other / "config.yaml").write_text(yaml.safe_dump({**cfg, "seed": 1, "name": "other"}))
-    assert main(["report", "--run", str(tiny_run), "--seeds", str(other)]) == 2
+    assert main(["report", "--run", run, "--seeds", str(other)]) == 2
     assert "not the same study" in capsys.readouterr().err
 
 
