@@ -203,15 +203,19 @@ def test_what_each_policy_knows():
     assert all(knowledge(n).deployable for n in ("start_only", "random", "sweep"))
 
 
-def _fake_evaluation(run, curves: dict[str, list[float]]) -> None:
-    """An evaluation folder of agent ``a5`` with the given fused-accuracy curves per policy."""
+def _fake_evaluation(
+    run, curves: dict[str, list[float]], extra: dict[str, dict] | None = None
+) -> None:
+    """An evaluation folder of agent ``a5`` with the given fused-accuracy curves per policy
+    (``extra``: more of a policy's metrics.json)."""
     from nbv.io import atomic_write_json
     from nbv.results import EvalSummary
     from nbv.run import RunLayout
 
     files = RunLayout(run).evaluation("a5")
     for policy, curve in curves.items():
-        atomic_write_json(files.metrics(policy), {"accuracy_vs_actions": {"fused": curve}})
+        metrics = {"accuracy_vs_actions": {"fused": curve}, **(extra or {}).get(policy, {})}
+        atomic_write_json(files.metrics(policy), metrics)
     EvalSummary(
         agent="a5",
         preset="tiny",
@@ -254,3 +258,35 @@ def test_seed_table_gives_each_seeds_paired_difference_and_a_t_interval(tmp_path
     one = seed_table(runs[:1])
     assert "| a5 | random | 1 | 50.0 | 50.0 | 60.0 |" in one
     assert "| a5 | random | 1 | +10.0 | +20.0 | +20.0 |" in one
+    # no most-confident curves, refusals or new views in these metrics: no such tables
+    assert not any("most confident" in line or "Refused" in line for line in lines)
+
+
+def test_seed_table_gives_the_most_confident_view_and_the_refusals_over_the_seeds(tmp_path):
+    from scipy import stats
+
+    from nbv.evaluate.report import seed_table
+
+    runs = []
+    for seed, refused in enumerate((0.5, 0.6, 0.7)):
+        runs.append(tmp_path / f"s{seed}")
+        extra = {
+            "agent": {
+                "accuracy_vs_actions": {"fused": [0.5, 0.9], "most_confident": [0.5, 0.7]},
+                "refused_actions": 0.0,
+                "new_views_per_episode": 2.0,
+            },
+            "random": {"refused_actions": refused, "new_views_per_episode": 2.0 - refused},
+        }
+        _fake_evaluation(runs[-1], {"agent": [0.5, 0.9], "random": [0.5, 0.6]}, extra)
+    lines = seed_table(runs)
+    at = next(i for i, line in enumerate(lines) if "most confident single view" in line)
+    assert "| a5 | agent | 3 | 70.0 [70.0, 70.0] |" in lines[at:]
+    table = lines[at : lines.index("", at + 2)]  # random's metrics have no such curve
+    assert not any(line.startswith("| a5 | random |") for line in table)
+    half = stats.t.ppf(0.975, 2) * 0.1 / np.sqrt(3)  # refused 0.5, 0.6, 0.7: sd 0.1
+    assert (
+        f"| a5 | random | 3 | 60.0 [{100 * (0.6 - half):.1f}, {100 * (0.6 + half):.1f}] | "
+        f"1.4 [{1.4 - half:.1f}, {1.4 + half:.1f}] |"
+    ) in lines
+    assert "| a5 | agent | 3 | 0.0 [0.0, 0.0] | 2.0 [2.0, 2.0] |" in lines

@@ -85,12 +85,18 @@ def _t_interval(values: list[float]) -> tuple[float, float, float] | None:
     return float(v.mean()), float(v.mean() - half), float(v.mean() + half)
 
 
-def _fused_curves(runs: list[Path]) -> list[dict[str, dict[str, list[float]]]]:
-    """Per run: agent -> policy -> its fused-accuracy curve (after k = 0..T actions), each
-    evaluation's metrics read once."""
-    out: list[dict[str, dict[str, list[float]]]] = []
+#: what the across-seed tables read of each policy's metrics.json
+_SEED_KEYS = ("refused_actions", "new_views_per_episode")
+
+_PerRun = list[dict[str, dict[str, dict[str, Any]]]]
+
+
+def _seed_metrics(runs: list[Path]) -> _PerRun:
+    """Per run: agent -> policy -> its accuracy curves by decision rule (after k = 0..T
+    actions) and the :data:`_SEED_KEYS` it has, each evaluation's metrics read once."""
+    out: _PerRun = []
     for r in runs:
-        by_agent: dict[str, dict[str, list[float]]] = {}
+        by_agent: dict[str, dict[str, dict[str, Any]]] = {}
         for files in RunLayout(r).all_evaluations():
             if not files.summary.exists():
                 continue
@@ -98,10 +104,28 @@ def _fused_curves(runs: list[Path]) -> list[dict[str, dict[str, list[float]]]]:
             for policy in s.policies:
                 path = files.metrics(policy)
                 if path.exists():
-                    curve = load_policy_metrics(path)["accuracy_vs_actions"]["fused"]
-                    by_agent.setdefault(s.agent, {})[policy] = curve
+                    m = load_policy_metrics(path)
+                    kept = {k: m[k] for k in _SEED_KEYS if k in m}
+                    by_agent.setdefault(s.agent, {})[policy] = {
+                        **kept,
+                        "curves": m["accuracy_vs_actions"],
+                    }
         out.append(by_agent)
     return out
+
+
+def _curves(per_run: _PerRun, rule: str) -> list[dict[str, dict[str, list[float]]]]:
+    """Per run: agent -> policy -> its accuracy curve with decision ``rule`` (fused,
+    most_confident), where its metrics have it."""
+    return [
+        {
+            agent: {
+                policy: m["curves"][rule] for policy, m in by_policy.items() if rule in m["curves"]
+            }
+            for agent, by_policy in by_agent.items()
+        }
+        for by_agent in per_run
+    ]
 
 
 def _across_runs(
@@ -141,11 +165,12 @@ def _ks(curves: list[list[float]]) -> list[int]:
     return [k for k in SEED_KS if k < steps] + [steps]
 
 
-def _level_cell(vals: list[float]) -> str:
+def _level_cell(vals: list[float], scale: float = 100.0) -> str:
+    """The mean [t-interval] of ``vals`` times ``scale`` (fractions as %), or the one value."""
     ci = _t_interval(vals)
     if ci is None:
-        return f"{100 * np.mean(vals):.1f}"
-    return f"{100 * ci[0]:.1f} [{100 * ci[1]:.1f}, {100 * ci[2]:.1f}]"
+        return f"{scale * np.mean(vals):.1f}"
+    return f"{scale * ci[0]:.1f} [{scale * ci[1]:.1f}, {scale * ci[2]:.1f}]"
 
 
 def _difference_cell(vals: list[float]) -> str:
@@ -173,25 +198,40 @@ def _seed_rows(
 
 
 def seed_table(runs: list[Path]) -> list[str]:
-    """Across runs that differ only in their seed: each agent's and policy's label-free (fused)
-    accuracy after k actions, and each agent minus every other policy of its evaluation, paired
-    on each run's start poses; each seed's value, the mean and a 95 % t-interval over the runs."""
-    per_run = _fused_curves(runs)
-    acc = _across_runs(per_run)
-    diffs = _across_runs(_paired(per_run))
+    """Across runs that differ only in their seed: each agent's and policy's label-free
+    accuracy after k actions (fused probabilities; the most confident single view), its refused
+    actions and new views per episode, and each agent minus every other policy of its
+    evaluation (fused), paired on each run's start poses; each seed's value, the mean and a
+    95 % t-interval over the runs."""
+    per_run = _seed_metrics(runs)
+    fused = _curves(per_run, "fused")
+    acc = _across_runs(fused)
     if not acc:
         return ["No evaluation in these runs yet.", ""]
     ks = _ks([c for by_policy in acc.values() for cs in by_policy.values() for c in cs])
     head = " | ".join(f"k = {k}" for k in ks)
     rule = "|".join("---" for _ in ks)
+    over = f"over {len(runs)} runs (seeds): mean [95 % t-interval over the runs]"
     lines = [
-        f"Accuracy % after k actions, fused probabilities (label-free), over {len(runs)} runs "
-        "(seeds): mean [95 % t-interval over the runs].",
+        f"Accuracy % after k actions, fused probabilities (label-free), {over}.",
         "",
         f"| agent | policy | runs | {head} |",
         f"|---|---|---|{rule}|",
         *_seed_rows(acc, ks, _level_cell),
     ]
+    confident = _across_runs(_curves(per_run, "most_confident"))
+    if confident:
+        lines += [
+            "",
+            "Accuracy % after k actions, the most confident single view so far (label-free), "
+            f"{over}.",
+            "",
+            f"| agent | policy | runs | {head} |",
+            f"|---|---|---|{rule}|",
+            *_seed_rows(confident, ks, _level_cell),
+        ]
+    lines += _refusal_rows(per_run, over)
+    diffs = _across_runs(_paired(fused))
     if diffs:
         lines += [
             "",
@@ -205,6 +245,33 @@ def seed_table(runs: list[Path]) -> list[str]:
             *_seed_rows(diffs, ks, _difference_cell),
         ]
     return lines + [""]
+
+
+def _refusal_rows(per_run: _PerRun, over: str) -> list[str]:
+    """The refused actions (% of all actions) and the new views per episode of each agent and
+    policy across the runs, where every run's metrics have them."""
+    both: dict[str, dict[str, list[tuple[float, float]]]] = {}
+    for by_agent in per_run:
+        for agent, by_policy in by_agent.items():
+            for policy, m in by_policy.items():
+                if all(k in m for k in _SEED_KEYS):
+                    value = (m["refused_actions"], m["new_views_per_episode"])
+                    both.setdefault(agent, {}).setdefault(policy, []).append(value)
+    if not both:
+        return []
+    return [
+        "",
+        f"Refused actions (% of the actions) and new views per episode, {over}.",
+        "",
+        "| agent | policy | runs | refused % | new views per episode |",
+        "|---|---|---|---|---|",
+        *(
+            f"| {agent} | {policy} | {len(vs)} | {_level_cell([v[0] for v in vs])} | "
+            f"{_level_cell([v[1] for v in vs], 1.0)} |"
+            for agent, by_policy in sorted(both.items())
+            for policy, vs in sorted(by_policy.items())
+        ),
+    ]
 
 
 def build_markdown(run: Path, seeds: list[Path] | None = None) -> str:
