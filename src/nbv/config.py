@@ -207,6 +207,7 @@ class ClassifierConfig:
         0, "early stopping after this many epochs without improvement (0 = off)", lo=0
     )
     finetune_epochs: int = _f(0, "epochs for M_pre (0 = same as epochs)", lo=0)
+    finetune_lr: float = _f(0.0, "Adam learning rate for M_pre (0 = same as lr)", lo=0.0)
     bf16: bool = _f(True, "bf16 autocast where the device supports it (training and inference)")
     inference: Literal["reference", "fp32", "bf16", "auto"] = _f(
         "fp32",

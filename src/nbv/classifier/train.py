@@ -157,7 +157,8 @@ def train_classifier(
         train_images, val_images: uint8 (N, H, W, C), e.g. ``np.memmap`` chunks of a dataset.
         train_labels, val_labels: int class ids (N,).
         n_classes: number of classes (the Linear layer's outputs).
-        cfg: the recipe; ``cfg.finetune_epochs`` replaces ``cfg.epochs`` when fine-tuning.
+        cfg: the recipe; ``cfg.finetune_epochs`` and ``cfg.finetune_lr`` replace ``cfg.epochs``
+            and ``cfg.lr`` when fine-tuning (where they are not 0).
         out_dir: the run folder.
         seed: seeds model initialisation, shuffling and augmentation.
         init_checkpoint: start from these weights (fine-tuning) with a fresh optimiser.
@@ -188,12 +189,13 @@ def train_classifier(
     use_bf16 = bool(cfg.bf16 and bf16_is_fast(device))
     finetune = init_checkpoint is not None
     epochs_total = cfg.finetune_epochs if finetune and cfg.finetune_epochs > 0 else cfg.epochs
+    lr = cfg.finetune_lr if finetune and cfg.finetune_lr > 0 else cfg.lr
     recipe = {
         "n_classes": int(n_classes),
         "head": cfg.head,
         "width": float(cfg.width),
         "batch_size": int(cfg.batch_size),
-        "lr": float(cfg.lr),
+        "lr": float(lr),
         "weight_decay": float(cfg.weight_decay),
         "lr_step_epochs": int(cfg.lr_step_epochs),
         "lr_gamma": float(cfg.lr_gamma),
@@ -209,7 +211,7 @@ def train_classifier(
     torch.manual_seed(seed)
     model = BasicNet(n_classes, cfg.head, cfg.width, in_channels=channels, image_size_px=h)
     model = model.to(device).to(memory_format=torch.channels_last)  # type: ignore[call-overload]
-    optimiser = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    optimiser = torch.optim.Adam(model.parameters(), lr=lr, weight_decay=cfg.weight_decay)
     scheduler = torch.optim.lr_scheduler.StepLR(
         optimiser, step_size=cfg.lr_step_epochs, gamma=cfg.lr_gamma
     )
