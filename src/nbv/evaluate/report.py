@@ -249,7 +249,7 @@ def seed_table(runs: list[Path]) -> list[str]:
 
 def _refusal_rows(per_run: _PerRun, over: str) -> list[str]:
     """The refused actions (% of all actions) and the new views per episode of each agent and
-    policy across the runs, where every run's metrics have them."""
+    policy across the runs whose metrics have both (the column "runs" counts them)."""
     both: dict[str, dict[str, list[tuple[float, float]]]] = {}
     for by_agent in per_run:
         for agent, by_policy in by_agent.items():
