@@ -145,6 +145,25 @@ def test_yaml_file_with_extends(tmp_path: Path):
         load_config(str(tmp_path / "bad.yaml"))
 
 
+def test_a_key_given_twice_is_refused_not_the_last_one_kept(tmp_path: Path):
+    """PyYAML keeps the last of two equal keys silently; an edited config (a key added where it
+    already was) must not run with a value other than the one its author read."""
+    f = tmp_path / "twice.yaml"
+    f.write_text("extends: tiny\nclassifier:\n  finetune_lr: 0.0001\n  finetune_lr: 0.0\n")
+    with pytest.raises(ConfigError, match="key 'finetune_lr' is given twice"):
+        load_config(str(f))
+    run, _ = open_run(tmp_path / "r", "tiny")  # the same in a run folder's stored config
+    text = (run / "config.yaml").read_text()
+    assert "\n  epochs: " in text
+    (run / "config.yaml").write_text(text.replace("\n  epochs: ", "\n  epochs: 3\n  epochs: ", 1))
+    with pytest.raises(ConfigError, match="key 'epochs' is given twice"):
+        open_run(run)
+    with pytest.raises(ConfigError, match="given twice"):  # and in a --set value
+        load_config("tiny", ["scene.camera={size_px: 40, size_px: 48}"])
+    f.write_text("extends: tiny\nclassifier:\n  finetune_lr: 0.0001\n")
+    assert load_config(str(f)).classifier.finetune_lr == 0.0001
+
+
 def test_run_folder_keeps_its_config(tmp_path: Path):
     run, cfg = open_run(tmp_path / "r", "tiny", ["seed=3"])
     assert (run / "config.yaml").exists()

@@ -20,6 +20,7 @@ from nbv.config import (
     from_dict,
     load_config,
     load_raw,
+    load_yaml,
     missing_key,
     save_config,
     to_dict,
@@ -49,7 +50,7 @@ def open_run(
     overrides = list(overrides)
     if stored.exists():
         try:
-            data = yaml.safe_load(stored.read_text())
+            data = load_yaml(stored.read_text())
         except yaml.YAMLError as exc:
             raise ConfigError(f"{stored}: not valid YAML ({exc})") from None
         except (OSError, UnicodeDecodeError) as exc:
