@@ -160,6 +160,9 @@ def test_a_key_given_twice_is_refused_not_the_last_one_kept(tmp_path: Path):
         open_run(run)
     with pytest.raises(ConfigError, match="given twice"):  # and in a --set value
         load_config("tiny", ["scene.camera={size_px: 40, size_px: 48}"])
+    f.write_text("? [a, b]\n: 1\n")  # an unhashable key is still a YAML error, not a crash
+    with pytest.raises(ConfigError, match="not valid YAML"):
+        load_config(str(f))
     f.write_text("extends: tiny\nclassifier:\n  finetune_lr: 0.0001\n")
     assert load_config(str(f)).classifier.finetune_lr == 0.0001
 

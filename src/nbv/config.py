@@ -583,7 +583,11 @@ def _unique_mapping(loader: yaml.SafeLoader, node: yaml.MappingNode) -> dict[Any
     seen: set[Any] = set()
     for key_node, _ in node.value:
         key = loader.construct_object(key_node)
-        if key in seen:
+        try:
+            twice = key in seen
+        except TypeError:  # an unhashable key: construct_mapping reports it, as safe_load does
+            continue
+        if twice:
             raise DuplicateKeyError(None, None, f"key {key!r} is given twice", key_node.start_mark)
         seen.add(key)
     return loader.construct_mapping(node)
