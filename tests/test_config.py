@@ -223,6 +223,33 @@ def test_a_config_stored_before_a_key_was_added_is_complete(tmp_path: Path):
     assert {k.split(".")[0] for k in ADDED_KEYS} <= set(to_dict(cfg))
 
 
+def test_a_run_folder_of_an_older_version_still_opens(tmp_path: Path):
+    """A config.yaml written by nbv at an older commit (tests/data) opens with today's code: a
+    key added since without an entry in config.ADDED_KEYS would make it "damaged" (it did:
+    classifier.finetune_lr); every value it stored is kept."""
+    import shutil
+
+    import yaml
+
+    from nbv.config import to_dict
+
+    stored = Path(__file__).parent / "data" / "run_config_tiny_10c9c1c.yaml"
+    run = tmp_path / "old"
+    run.mkdir()
+    shutil.copy(stored, run / "config.yaml")
+    cfg = open_run(run)[1]
+
+    def kept(old: dict, new: dict, prefix: str = "") -> None:
+        for key, value in old.items():
+            assert key in new, f"{prefix}{key}"
+            if isinstance(value, dict):
+                kept(value, new[key], f"{prefix}{key}.")
+            else:
+                assert new[key] == value, f"{prefix}{key}: {new[key]!r} != {value!r}"
+
+    kept(yaml.safe_load(stored.read_text()), to_dict(cfg))
+
+
 def test_an_empty_yaml_file_is_refused(tmp_path: Path):
     (tmp_path / "empty.yaml").write_text("")
     with pytest.raises(ConfigError, match="is empty"):

@@ -504,6 +504,7 @@ ADDED_KEYS: dict[str, Any] = {
     "env.reward": None,
     "agent.overlap": None,
     "agent.select_by": "cdiff",  # before it, every agent was picked by the per-view C_diff
+    "classifier.finetune_lr": None,
 }
 
 
