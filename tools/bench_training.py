@@ -6,8 +6,9 @@
       OMP_NUM_THREADS=1 python tools/bench_training.py --run runs/standard --sbx
 
 nbv bench's training loop (:func:`nbv.bench.harness.bench_training_loop`), interleaved: without
---sbx with 1 env (serial, and with agent.overlap: the env in a worker while the update runs),
-2 subprocess envs and 2 batched envs (2 updates per call); with --sbx
+--sbx with 1 env (serial; with agent.overlap: the env in a worker while the update runs; and
+with agent.overlap and vec_env=batched: the worker moves and renders, this process updates and
+classifies), 2 subprocess envs and 2 batched envs (2 updates per call); with --sbx
 stable-baselines3's and SBX's SAC on 1 env, the same settings. Prints JSON; measure on an idle
 machine.
 """
@@ -32,7 +33,9 @@ def main() -> int:
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--sbx", action="store_true", help="SB3 against SBX instead")
     ap.add_argument(
-        "--overlap-only", action="store_true", help="only 1 env, serial and agent.overlap"
+        "--overlap-only",
+        action="store_true",
+        help="only 1 env: serial and the two agent.overlap variants",
     )
     args = ap.parse_args()
     from nbv.bench.harness import bench_training_loop
@@ -51,10 +54,15 @@ def main() -> int:
             for key, n, kind, overlap in (
                 ("1env", 1, "subprocess", False),
                 ("1env_overlapped", 1, "subprocess", True),
+                ("1env_batched_overlapped", 1, "batched", True),
                 ("2env_subprocess", 2, "subprocess", False),
                 ("2env_batched", 2, "batched", False),
             ):
-                if args.overlap_only and key not in ("1env", "1env_overlapped"):
+                if args.overlap_only and key not in (
+                    "1env",
+                    "1env_overlapped",
+                    "1env_batched_overlapped",
+                ):
                     continue
                 v = bench_training_loop(
                     cfg, args.steps, args.run, "robot", n, kind, overlap=overlap
