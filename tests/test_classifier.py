@@ -364,14 +364,25 @@ def test_finetune_and_bf16_paths(squares: dict[str, np.ndarray], tmp_path: Path)
     base = train_classifier(
         *args, dataclasses.replace(TINY, epochs=1), tmp_path / "m", seed=0, log=lambda _: None
     )
-    cfg = dataclasses.replace(TINY, epochs=5, finetune_epochs=1, finetune_lr=1e-4, bf16=True)
+    cfg = dataclasses.replace(
+        TINY,
+        epochs=5,
+        lr_step_epochs=1,
+        finetune_epochs=3,
+        finetune_lr=1e-4,
+        finetune_lr_step_epochs=2,
+        bf16=True,
+    )
     lines: list[str] = []
     tuned = train_classifier(
         *args, cfg, tmp_path / "m_pre", seed=0, init_checkpoint=base.checkpoint, log=lines.append
     )
-    assert tuned.epochs_run == 1  # finetune_epochs replaces epochs
+    assert tuned.epochs_run == 3  # finetune_epochs replaces epochs
     assert any("fine-tuning" in line for line in lines)
-    assert TINY.lr != 1e-4 and any("lr 1.00e-04" in line for line in lines)  # and finetune_lr lr
+    # finetune_lr replaces lr, and finetune_lr_step_epochs the step (lr_step_epochs=1 would
+    # divide it after the first epoch)
+    lrs = [line.split(", lr ")[1].split(",")[0] for line in lines if ", lr " in line]
+    assert TINY.lr != 1e-4 and lrs == ["1.00e-04", "1.00e-04", "1.00e-05"], lines
     with pytest.raises(DataError, match="n_classes"):
         train_classifier(
             small["xtr"], small["ytr"], small["xva"], small["yva"], 4, TINY, tmp_path / "bad",

@@ -208,6 +208,9 @@ class ClassifierConfig:
     )
     finetune_epochs: int = _f(0, "epochs for M_pre (0 = same as epochs)", lo=0)
     finetune_lr: float = _f(0.0, "Adam learning rate for M_pre (0 = same as lr)", lo=0.0)
+    finetune_lr_step_epochs: int = _f(
+        0, "M_pre's learning-rate step, in epochs (0 = same as lr_step_epochs)", lo=0
+    )
     bf16: bool = _f(True, "bf16 autocast where the device supports it (training and inference)")
     inference: Literal["reference", "fp32", "bf16", "auto"] = _f(
         "fp32",
@@ -505,6 +508,7 @@ ADDED_KEYS: dict[str, Any] = {
     "agent.overlap": None,
     "agent.select_by": "cdiff",  # before it, every agent was picked by the per-view C_diff
     "classifier.finetune_lr": None,
+    "classifier.finetune_lr_step_epochs": None,
 }
 
 

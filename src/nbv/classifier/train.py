@@ -157,8 +157,9 @@ def train_classifier(
         train_images, val_images: uint8 (N, H, W, C), e.g. ``np.memmap`` chunks of a dataset.
         train_labels, val_labels: int class ids (N,).
         n_classes: number of classes (the Linear layer's outputs).
-        cfg: the recipe; ``cfg.finetune_epochs`` and ``cfg.finetune_lr`` replace ``cfg.epochs``
-            and ``cfg.lr`` when fine-tuning (where they are not 0).
+        cfg: the recipe; ``cfg.finetune_epochs``, ``cfg.finetune_lr`` and
+            ``cfg.finetune_lr_step_epochs`` replace ``cfg.epochs``, ``cfg.lr`` and
+            ``cfg.lr_step_epochs`` when fine-tuning (where they are not 0).
         out_dir: the run folder.
         seed: seeds model initialisation, shuffling and augmentation.
         init_checkpoint: start from these weights (fine-tuning) with a fresh optimiser.
@@ -190,6 +191,11 @@ def train_classifier(
     finetune = init_checkpoint is not None
     epochs_total = cfg.finetune_epochs if finetune and cfg.finetune_epochs > 0 else cfg.epochs
     lr = cfg.finetune_lr if finetune and cfg.finetune_lr > 0 else cfg.lr
+    step = (
+        cfg.finetune_lr_step_epochs
+        if finetune and cfg.finetune_lr_step_epochs > 0
+        else cfg.lr_step_epochs
+    )
     recipe = {
         "n_classes": int(n_classes),
         "head": cfg.head,
@@ -197,7 +203,7 @@ def train_classifier(
         "batch_size": int(cfg.batch_size),
         "lr": float(lr),
         "weight_decay": float(cfg.weight_decay),
-        "lr_step_epochs": int(cfg.lr_step_epochs),
+        "lr_step_epochs": int(step),
         "lr_gamma": float(cfg.lr_gamma),
         "rotation_deg": float(cfg.rotation_deg),
         "hflip": bool(cfg.hflip),
@@ -212,9 +218,7 @@ def train_classifier(
     model = BasicNet(n_classes, cfg.head, cfg.width, in_channels=channels, image_size_px=h)
     model = model.to(device).to(memory_format=torch.channels_last)  # type: ignore[call-overload]
     optimiser = torch.optim.Adam(model.parameters(), lr=lr, weight_decay=cfg.weight_decay)
-    scheduler = torch.optim.lr_scheduler.StepLR(
-        optimiser, step_size=cfg.lr_step_epochs, gamma=cfg.lr_gamma
-    )
+    scheduler = torch.optim.lr_scheduler.StepLR(optimiser, step_size=step, gamma=cfg.lr_gamma)
     generator = torch.Generator().manual_seed(seed)
 
     last_path, best_path = out_dir / "last.pt", out_dir / "best.pt"
