@@ -464,6 +464,11 @@ def test_report_across_seeds_needs_the_same_study(tiny_run: Path, tmp_path: Path
     (other / "config.yaml").write_text(yaml.safe_dump({**cfg, "seed": 1}))
     assert main(["report", "--run", run, "--seeds", str(other)]) == 0
     assert "Across seeds" in (tiny_run / "report.md").read_text()
+    # a seed's folder written before a key was added (config.ADDED_KEYS) is the same study
+    older = {**cfg, "seed": 1, "classifier": dict(cfg["classifier"])}
+    del older["classifier"]["finetune_lr"]
+    (other / "config.yaml").write_text(yaml.safe_dump(older))
+    assert main(["report", "--run", run, "--seeds", str(other)]) == 0
     (other / "config.yaml").write_text(yaml.safe_dump({**cfg, "seed": 1, "name": "other"}))
     assert main(["report", "--run", run, "--seeds", str(other)]) == 2
     assert "not the same study" in capsys.readouterr().err
