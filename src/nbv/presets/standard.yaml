@@ -1,8 +1,8 @@
 # The study at a scale whose results mean something, in about an hour on a 2-core machine with
 # `nbv reproduce --jobs 2` (docs/RESULTS.md has its time and numbers), so that three seeds fit
 # in an afternoon. Labelled "standard" in every output: the hand view as in quick, at 64 px;
-# 800 poses per class (paper 2000), a half-width BasicNet for 10 epochs (paper 200), 50k SAC
-# steps per agent (paper 900k), 10 evaluation start poses per object (paper 1000).
+# 800 poses per class (paper 2000), a half-width BasicNet for 10 epochs (M_pre 12; paper 200),
+# 50k SAC steps per agent (paper 900k), 10 evaluation start poses per object (paper 1000).
 # Unlike the paper, the agents are paid for what a view adds to the fused decision
 # (env.reward: fused_gain; the label in the reward only) and their best model is picked by the
 # fused decision's validation C_diff (agent.select_by: auto): with the paper's per-view reward
@@ -23,7 +23,10 @@ classifier:
   batch_size: 64
   lr_step_epochs: 5
   patience: 0  # no early stopping: the first epochs' validation accuracy is too noisy (docs/CLASSIFIER.md)
-  finetune_epochs: 6
+  # M_pre: 10 epochs at lr 1e-3, then 2 at 1e-4 (with the models' 5 + 1 it reached 50.28 % and
+  # 42.92 % on seeds 3 and 0; this, 58.40 and 52.71: docs/CLASSIFIER.md)
+  finetune_epochs: 12
+  finetune_lr_step_epochs: 10
 env:
   reward: fused_gain
 agent:
