@@ -58,11 +58,7 @@ def main() -> int:
                 ("2env_subprocess", 2, "subprocess", False),
                 ("2env_batched", 2, "batched", False),
             ):
-                if args.overlap_only and key not in (
-                    "1env",
-                    "1env_overlapped",
-                    "1env_batched_overlapped",
-                ):
+                if args.overlap_only and n != 1:
                     continue
                 v = bench_training_loop(
                     cfg, args.steps, args.run, "robot", n, kind, overlap=overlap

@@ -189,13 +189,13 @@ def train_classifier(
     device = resolve_device(cfg.device)
     use_bf16 = bool(cfg.bf16 and bf16_is_fast(device))
     finetune = init_checkpoint is not None
-    epochs_total = cfg.finetune_epochs if finetune and cfg.finetune_epochs > 0 else cfg.epochs
-    lr = cfg.finetune_lr if finetune and cfg.finetune_lr > 0 else cfg.lr
-    step = (
-        cfg.finetune_lr_step_epochs
-        if finetune and cfg.finetune_lr_step_epochs > 0
-        else cfg.lr_step_epochs
-    )
+
+    def recipe_value(own: Any, base: Any) -> Any:  # a finetune_* key replaces its base, if set
+        return own if finetune and own > 0 else base
+
+    epochs_total = recipe_value(cfg.finetune_epochs, cfg.epochs)
+    lr = recipe_value(cfg.finetune_lr, cfg.lr)
+    step = recipe_value(cfg.finetune_lr_step_epochs, cfg.lr_step_epochs)
     recipe = {
         "n_classes": int(n_classes),
         "head": cfg.head,
