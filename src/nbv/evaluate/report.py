@@ -616,19 +616,19 @@ def write_report(run: Path, seeds: list[Path] | None = None) -> tuple[Path, Path
     """``report.md`` and ``report.html`` of ``run``. ``seeds``: other run folders of the same
     study with other seeds (intervals over seeds); each must differ from ``run`` only in its
     seed and have an evaluation."""
-    from nbv.config import load_stored, to_dict
-    from nbv.run import first_difference
+    from nbv.config import to_dict
+    from nbv.run import first_difference, open_run
 
     layout = RunLayout(run)
     # as each folder's version meant it: a key added since (config.ADDED_KEYS) is no difference
-    mine = to_dict(load_stored(layout.config))
+    mine = to_dict(open_run(run)[1])
     for other in seeds or []:
         theirs_layout = RunLayout(other)
         if not theirs_layout.evals.is_dir() or not theirs_layout.config.exists():
             raise DataError(
                 f"--seeds: {str(other)!r} has no evaluation (run `nbv evaluate` there first)"
             )
-        theirs = to_dict(load_stored(theirs_layout.config))
+        theirs = to_dict(open_run(other)[1])
         diff = first_difference({**mine, "seed": 0}, {**theirs, "seed": 0})
         if diff:
             raise ConfigError(
