@@ -20,6 +20,7 @@ def test_bench_quick_mode_produces_every_figure(tmp_path: Path):
         "classifier_ms_per_image_b64_bf16",
         "reference_steps_per_s",
         "env_step_ms_robot_reachable",
+        "env_reset_ms_robot",
         "env_step_ms_robot_random_mean",
         "env_steps_per_s_robot_1env",
         "env_steps_per_s_objects_1env",
@@ -80,8 +81,11 @@ def test_targets_pass_and_fail_as_the_ratios_say():
     r["training_steps_per_s_robot_2env_batched"] = 100.0
     assert targets(r, cfg)["training_two_envs_over_one"]["pass"]  # 1.56x
     assert not t["training_overlapped_over_serial"]["pass"]  # 1.48x
+    assert not t["training_overlapped_steps_per_s"]["pass"]  # 95 steps/s
     r["training_steps_per_s_robot_1env_overlapped"] = 97.0
     assert targets(r, cfg)["training_overlapped_over_serial"]["pass"]  # 1.52x
+    r["training_steps_per_s_robot_1env_overlapped"] = 100.0
+    assert targets(r, cfg)["training_overlapped_steps_per_s"]["pass"]  # the 100
 
 
 def test_agreement_target_is_about_the_inference_mode_in_use():

@@ -8,7 +8,8 @@
 nbv bench's training loop (:func:`nbv.bench.harness.bench_training_loop`), interleaved: without
 --sbx with 1 env (serial; with agent.overlap: the env in a worker while the update runs; and
 with agent.overlap and vec_env=batched: the worker moves and renders, this process updates and
-classifies), 2 subprocess envs and 2 batched envs (2 updates per call); with --sbx
+classifies), 2 subprocess envs and 2 batched envs (2 updates per call), and 2 subprocess envs
+with agent.overlap (the two workers step while this process runs the two updates); with --sbx
 stable-baselines3's and SBX's SAC on 1 env, the same settings. Prints JSON; measure on an idle
 machine.
 """
@@ -35,7 +36,7 @@ def main() -> int:
     ap.add_argument(
         "--overlap-only",
         action="store_true",
-        help="only 1 env: serial and the two agent.overlap variants",
+        help="only the serial 1-env loop and the agent.overlap variants (1 env, 1 batched env, 2 envs)",
     )
     args = ap.parse_args()
     from nbv.bench.harness import bench_training_loop
@@ -57,8 +58,9 @@ def main() -> int:
                 ("1env_batched_overlapped", 1, "batched", True),
                 ("2env_subprocess", 2, "subprocess", False),
                 ("2env_batched", 2, "batched", False),
+                ("2env_overlapped", 2, "subprocess", True),
             ):
-                if args.overlap_only and n != 1:
+                if args.overlap_only and not overlap and n != 1:
                     continue
                 v = bench_training_loop(
                     cfg, args.steps, args.run, "robot", n, kind, overlap=overlap

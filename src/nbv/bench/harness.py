@@ -261,21 +261,39 @@ def bench_env_step_breakdown(
     cfg: ExperimentConfig, steps: int, run: Path | None, reachable: np.ndarray
 ) -> dict[str, float]:
     """One env in this process, robot mode, on ``reachable`` actions (each step then moves,
-    renders and classifies): median step time, to set beside the sum of its parts. Also the mean
-    step time on uniformly random actions, of which most are refused as unreachable."""
+    renders and classifies), in episodes of ``env.steps_per_episode`` steps as in training (an
+    episode's bookkeeping grows with its views): median step time, to set beside the sum of its
+    parts, and median reset time (the start-pose search, its render and forward), timed apart.
+    Also the mean step time on uniformly random actions, of which most are refused as
+    unreachable."""
     env = _one_env(with_overrides(cfg, "scene.mode=robot"), run)
+    per_episode = cfg.env.steps_per_episode
     try:
         rng = np.random.default_rng(0)
         env.reset(seed=0)
-        it = iter(range(10**9))
-        ms = _median_ms(lambda: env.step(reachable[next(it) % len(reachable)]), steps)
+        step_s: list[float] = []
+        reset_s: list[float] = []
+        for i in range(steps + 2):  # the first two warm up
+            if i and i % per_episode == 0:
+                t = time.perf_counter()
+                env.reset()
+                reset_s.append(time.perf_counter() - t)
+            t = time.perf_counter()
+            env.step(reachable[i % len(reachable)])
+            step_s.append(time.perf_counter() - t)
         t = time.perf_counter()
-        for _ in range(steps):
+        for i in range(steps):
+            if i % per_episode == 0:
+                env.reset()
             env.step(rng.uniform(-1, 1, 7))
         mean_random = 1e3 * (time.perf_counter() - t) / steps
     finally:
         env.close()
-    return {"env_step_ms_robot_reachable": ms, "env_step_ms_robot_random_mean": mean_random}
+    return {
+        "env_step_ms_robot_reachable": 1e3 * statistics.median(step_s[2:]),
+        "env_reset_ms_robot": 1e3 * statistics.median(reset_s) if reset_s else float("nan"),
+        "env_step_ms_robot_random_mean": mean_random,
+    }
 
 
 def bench_sac(cfg: ExperimentConfig, updates: int) -> dict[str, float]:
@@ -594,6 +612,13 @@ def targets(r: dict[str, Any], cfg: ExperimentConfig) -> dict[str, Any]:
             / r["training_steps_per_s_robot_1env"],
             "target": ">= 1.5",
             "about": "robot-mode SAC training steps/s, 1 env with agent.overlap over 1 env serial",
+        },
+        # issue 15's own number, in steps/s: machine-dependent, so compare it on one machine
+        # (docs/PERFORMANCE.md has it for several); the ratio above is the machine-free form
+        "training_overlapped_steps_per_s": {
+            "value": r["training_steps_per_s_robot_1env_overlapped"],
+            "target": ">= 100",
+            "about": "robot-mode SAC training steps/s, 1 env with agent.overlap (one update per step)",
         },
         "two_workers_over_one": {
             "value": r["generation_images_per_s_2workers"] / r["generation_images_per_s_1worker"],
