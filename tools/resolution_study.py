@@ -77,6 +77,16 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     )
     p.add_argument("--models", nargs="+", default=["objects", "robot"])
     p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="any other config value for every cell, as nbv's --set (repeatable), e.g. the "
+        "quick recipe before 2026-12-20: --lr-step-epochs 4 --set classifier.finetune_epochs=5 "
+        "--set classifier.finetune_lr_step_epochs=0",
+    )
+    p.add_argument(
         "--table-only",
         action="store_true",
         help="rewrite results.md from results.json and print it",
@@ -387,6 +397,7 @@ def main(argv: list[str] | None = None) -> int:
         f"classifier.epochs={epochs}",
         f"classifier.lr_step_epochs={lr_step}",
         f"classifier.patience={patience}",
+        *args.overrides,
     ]
     settings = {
         "view": view,
@@ -396,6 +407,7 @@ def main(argv: list[str] | None = None) -> int:
         "epochs": epochs,
         "lr_step_epochs": lr_step,
         "patience": patience,
+        "overrides": list(args.overrides),
         "batch_size": quick.classifier.batch_size,
         "threads": args.threads,
         "quick_epochs": {
@@ -416,6 +428,7 @@ def main(argv: list[str] | None = None) -> int:
             ("view", "full"),  # results from before the hand view were full-frame ones
             ("window_m", None),
             ("seed", 0),
+            ("overrides", []),
         )
     ):
         print(
