@@ -1,7 +1,8 @@
 # The README's main job: the whole study at reduced scale on a 2-core laptop (budget ~20 min).
 # Labelled "quick" in every output: 400 poses per class (paper 2000), 48 px images (paper 224), a
-# half-width BasicNet, 8 epochs (paper 200), 8k SAC steps per agent (paper 900k), few evaluation
-# episodes. docs/CLASSIFIER.md has the accuracy-vs-resolution-vs-time table behind the choice.
+# half-width BasicNet, 8 epochs (M_pre 10; paper 200), 8k SAC steps per agent (paper 900k), few
+# evaluation episodes. docs/CLASSIFIER.md has the accuracy-vs-resolution-vs-time table behind the
+# choice.
 # The hand view: the camera renders only a 0.25 m window around the held object (docs/SCENE.md),
 # so the 48 px image shows the object, not the room (the full frame gave it ~12 px).
 name: quick
@@ -17,9 +18,12 @@ classifier:
   width: 0.5
   epochs: 8
   batch_size: 64
-  lr_step_epochs: 4
+  lr_step_epochs: 6  # 6 epochs at lr 1e-3, then 2 at 1e-4 (docs/CLASSIFIER.md, 2026-12-20)
   patience: 0  # no early stopping: the first epochs' validation accuracy is too noisy (docs/CLASSIFIER.md)
-  finetune_epochs: 5
+  # M_pre: 8 epochs at 1e-3, then 2 at 1e-4 (with 4 + 1 it reached 32.5 % on S_robot over three
+  # seeds; this, 42.6 %: docs/CLASSIFIER.md)
+  finetune_epochs: 10
+  finetune_lr_step_epochs: 8
 agent:
   total_steps: 8000
   learning_starts: 1000
