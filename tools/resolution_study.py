@@ -42,6 +42,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    from nbv.cli import add_set_argument
+
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--root", type=Path, default=ROOT / "runs" / "study")
     p.add_argument("--sizes", type=int, nargs="+", default=[48, 64, 96, 128])
@@ -76,12 +78,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "--threads", type=int, default=1, help="torch CPU threads (training + inference)"
     )
     p.add_argument("--models", nargs="+", default=["objects", "robot"])
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
+    add_set_argument(
+        p,
         help="any other config value for every cell, as nbv's --set (repeatable), e.g. the "
         "quick recipe before 2026-12-20: --lr-step-epochs 4 --set classifier.finetune_epochs=5 "
         "--set classifier.finetune_lr_step_epochs=0",

@@ -43,13 +43,17 @@ def _config_args(
         default=None,
         help=config_help or f"preset name or YAML file (default: {default})",
     )
+    add_set_argument(p)
+
+
+def add_set_argument(
+    p: argparse.ArgumentParser,
+    help: str = "override one config value, e.g. --set scene.camera.size_px=96 (repeatable)",
+) -> None:
+    """``--set KEY=VALUE`` (repeatable) into ``args.overrides``, as every command has it (also
+    used by the dev tools)."""
     p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override one config value, e.g. --set scene.camera.size_px=96 (repeatable)",
+        "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help=help
     )
 
 
