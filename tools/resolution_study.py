@@ -80,7 +80,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--models", nargs="+", default=["objects", "robot"])
     add_set_argument(
         p,
-        help="any other config value for every cell, as nbv's --set (repeatable), e.g. the "
+        help="any other config value for every cell and its image sets, as nbv's --set "
+        "(repeatable; not for a key this tool has its own flag for), e.g. the "
         "quick recipe before 2026-12-20: --lr-step-epochs 4 --set classifier.finetune_epochs=5 "
         "--set classifier.finetune_lr_step_epochs=0",
     )
@@ -374,8 +375,30 @@ def main(argv: list[str] | None = None) -> int:
         print(markdown_table(results), end="")
         return 0
 
+    own = {  # keys set by this tool's own flags (or per cell): --set may not give them again
+        "seed",
+        "dataset.poses",
+        "dataset.workers",
+        "scene.camera.size_px",
+        "scene.camera.view",
+        "scene.camera.window_m",
+        "classifier.width",
+        "classifier.epochs",
+        "classifier.lr_step_epochs",
+        "classifier.patience",
+        "classifier.threads",
+    }
+    for item in args.overrides:
+        if item.split("=", 1)[0].strip() in own:
+            print(
+                f"--set {item}: this key has its own flag or is set per cell "
+                f"(--seed, --poses, --sizes, --view, --window, --widths, --epochs, "
+                f"--lr-step-epochs, --patience, --threads)",
+                file=sys.stderr,
+            )
+            return 2
     torch.set_num_threads(args.threads)
-    quick = load_config("quick")
+    quick = load_config("quick", list(args.overrides))  # the recipe the cells train with
     epochs = args.epochs or quick.classifier.epochs
     lr_step = args.lr_step_epochs or quick.classifier.lr_step_epochs
     poses = args.poses or quick.dataset.poses
@@ -388,6 +411,7 @@ def main(argv: list[str] | None = None) -> int:
         f"scene.camera.view={view}",
         f"scene.camera.window_m={window}",
         f"seed={args.seed}",
+        *args.overrides,  # in the image sets' config too, where a key is theirs
     ]
     patience = args.patience if args.patience >= 0 else quick.classifier.patience
     recipe = [
@@ -395,7 +419,6 @@ def main(argv: list[str] | None = None) -> int:
         f"classifier.epochs={epochs}",
         f"classifier.lr_step_epochs={lr_step}",
         f"classifier.patience={patience}",
-        *args.overrides,
     ]
     settings = {
         "view": view,

@@ -1,5 +1,6 @@
 """``nbv bench``: what each part of a step costs on this machine, the first implementation's way of
-doing a step measured side by side, and the targets as ratios with pass/fail.
+doing a step measured side by side, and the targets with pass/fail (ratios measured in the same
+run, and issue 15's training steps/s).
 
 Every figure is a median over repeats, measured in this process (or in worker processes where the
 figure is about parallelism). Nothing here is asserted in unit tests: targets live in the JSON.
@@ -281,18 +282,23 @@ def bench_env_step_breakdown(
             t = time.perf_counter()
             env.step(reachable[i % len(reachable)])
             step_s.append(time.perf_counter() - t)
-        t = time.perf_counter()
+        if not reset_s:  # episodes longer than the run: time one reset all the same
+            t = time.perf_counter()
+            env.reset()
+            reset_s.append(time.perf_counter() - t)
+        random_s = 0.0
         for i in range(steps):
             if i % per_episode == 0:
-                env.reset()
+                env.reset()  # not timed: the mean is of steps, as above
+            t = time.perf_counter()
             env.step(rng.uniform(-1, 1, 7))
-        mean_random = 1e3 * (time.perf_counter() - t) / steps
+            random_s += time.perf_counter() - t
     finally:
         env.close()
     return {
         "env_step_ms_robot_reachable": 1e3 * statistics.median(step_s[2:]),
-        "env_reset_ms_robot": 1e3 * statistics.median(reset_s) if reset_s else float("nan"),
-        "env_step_ms_robot_random_mean": mean_random,
+        "env_reset_ms_robot": 1e3 * statistics.median(reset_s),
+        "env_step_ms_robot_random_mean": 1e3 * random_s / steps,
     }
 
 
