@@ -375,19 +375,31 @@ def main(argv: list[str] | None = None) -> int:
         print(markdown_table(results), end="")
         return 0
 
-    own = {  # keys set by this tool's own flags (or per cell): --set may not give them again
-        "seed",
-        "dataset.poses",
-        "dataset.workers",
-        "scene.camera.size_px",
-        "scene.camera.view",
-        "scene.camera.window_m",
-        "classifier.width",
-        "classifier.epochs",
-        "classifier.lr_step_epochs",
-        "classifier.patience",
-        "classifier.threads",
-    }
+    torch.set_num_threads(args.threads)
+    quick = load_config("quick", list(args.overrides))  # the recipe the cells train with
+    epochs = args.epochs or quick.classifier.epochs
+    lr_step = args.lr_step_epochs or quick.classifier.lr_step_epochs
+    poses = args.poses or quick.dataset.poses
+    view = args.view or quick.scene.camera.view
+    window = args.window or quick.scene.camera.window_m
+    patience = args.patience if args.patience >= 0 else quick.classifier.patience
+    base = [
+        "dataset.workers=1",
+        f"dataset.poses={poses}",
+        f"classifier.threads={args.threads}",
+        f"scene.camera.view={view}",
+        f"scene.camera.window_m={window}",
+        f"seed={args.seed}",
+    ]
+    training = [
+        f"classifier.epochs={epochs}",
+        f"classifier.lr_step_epochs={lr_step}",
+        f"classifier.patience={patience}",
+    ]
+    # the keys this tool sets itself (run_cell adds the size and the width): --set may not give
+    # them again, or a cell would be filed under one value and trained with another
+    own = {item.split("=", 1)[0] for item in [*base, *training]}
+    own |= {"scene.camera.size_px", "classifier.width"}
     for item in args.overrides:
         if item.split("=", 1)[0].strip() in own:
             print(
@@ -397,29 +409,8 @@ def main(argv: list[str] | None = None) -> int:
                 file=sys.stderr,
             )
             return 2
-    torch.set_num_threads(args.threads)
-    quick = load_config("quick", list(args.overrides))  # the recipe the cells train with
-    epochs = args.epochs or quick.classifier.epochs
-    lr_step = args.lr_step_epochs or quick.classifier.lr_step_epochs
-    poses = args.poses or quick.dataset.poses
-    view = args.view or quick.scene.camera.view
-    window = args.window or quick.scene.camera.window_m
-    base = [
-        "dataset.workers=1",
-        f"dataset.poses={poses}",
-        f"classifier.threads={args.threads}",
-        f"scene.camera.view={view}",
-        f"scene.camera.window_m={window}",
-        f"seed={args.seed}",
-        *args.overrides,  # in the image sets' config too, where a key is theirs
-    ]
-    patience = args.patience if args.patience >= 0 else quick.classifier.patience
-    recipe = [
-        *base,
-        f"classifier.epochs={epochs}",
-        f"classifier.lr_step_epochs={lr_step}",
-        f"classifier.patience={patience}",
-    ]
+    base += args.overrides  # in the image sets' config too, where a key is theirs
+    recipe = [*base, *training]
     settings = {
         "view": view,
         "window_m": window if view == "hand" else None,

@@ -269,6 +269,12 @@ def bench_env_step_breakdown(
     unreachable."""
     env = _one_env(with_overrides(cfg, "scene.mode=robot"), run)
     per_episode = cfg.env.steps_per_episode
+
+    def seconds(fn: Callable[..., Any], *args: Any) -> float:
+        t = time.perf_counter()
+        fn(*args)
+        return time.perf_counter() - t
+
     try:
         rng = np.random.default_rng(0)
         env.reset(seed=0)
@@ -276,23 +282,15 @@ def bench_env_step_breakdown(
         reset_s: list[float] = []
         for i in range(steps + 2):  # the first two warm up
             if i and i % per_episode == 0:
-                t = time.perf_counter()
-                env.reset()
-                reset_s.append(time.perf_counter() - t)
-            t = time.perf_counter()
-            env.step(reachable[i % len(reachable)])
-            step_s.append(time.perf_counter() - t)
+                reset_s.append(seconds(env.reset))
+            step_s.append(seconds(env.step, reachable[i % len(reachable)]))
         if not reset_s:  # episodes longer than the run: time one reset all the same
-            t = time.perf_counter()
-            env.reset()
-            reset_s.append(time.perf_counter() - t)
+            reset_s.append(seconds(env.reset))
         random_s = 0.0
         for i in range(steps):
             if i % per_episode == 0:
                 env.reset()  # not timed: the mean is of steps, as above
-            t = time.perf_counter()
-            env.step(rng.uniform(-1, 1, 7))
-            random_s += time.perf_counter() - t
+            random_s += seconds(env.step, rng.uniform(-1, 1, 7))
     finally:
         env.close()
     return {
