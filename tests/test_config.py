@@ -211,9 +211,14 @@ def test_a_config_stored_before_a_key_was_added_is_complete(tmp_path: Path):
             node = node[part]
         del node[rest[-1]]
     (run / "config.yaml").write_text(yaml.safe_dump(data))
-    # the defaults, but agent.select_by: before it, agents were picked by the per-view C_diff
+    # the defaults, but agent.select_by: before it, agents were picked by the per-view C_diff;
+    # and a new view was any pose twice the IK tolerances from every fused view's
     before = [f"{k}={v}" for k, v in ADDED_KEYS.items() if v is not None]
-    assert before == ["agent.select_by=cdiff"]
+    assert before == [
+        "agent.select_by=cdiff",
+        "env.new_view_min_rotation_deg=-1.0",
+        "env.new_view_min_position_m=-1.0",
+    ]
     reopened = open_run(run)[1]
     assert reopened == with_overrides(cfg, *before) and selection_metric(reopened) == "cdiff"
     del data["env"]["observation"]

@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from nbv.classifier.metrics import fuse_probabilities
 from nbv.config import load_config
 from nbv.env import NextBestViewEnv
 from nbv.evaluate.metrics import evaluate_episodes, to_episodes
@@ -94,15 +95,16 @@ def test_a_step_after_look_ahead_executes_the_scored_solution(robot_env, fake_cl
         np.testing.assert_array_equal(env.view_image, env.scene.render())
 
 
-@pytest.mark.parametrize("name", ["greedy", "oracle"])
+@pytest.mark.parametrize("name", ["greedy", "greedy_fused", "oracle"])
 def test_look_ahead_baselines_execute_what_they_scored(robot_env, name):
     env = robot_env
     policy = BASELINES[name](env, seed=0, candidates=4, steps=4)
     starts = _starts(env, 1)
-    scored = []
+    scored, fused_before = [], []
     predict = policy.predict
 
     def spy(obs, deterministic=True):
+        fused_before.append(env.fused_probabilities)
         out = predict(obs, deterministic)
         scored.append(policy.scored)
         return out
@@ -120,30 +122,43 @@ def test_look_ahead_baselines_execute_what_they_scored(robot_env, name):
     rows = rollout(policy, env, starts, 4, name)
     executed = [r for r in rows if r["step"] > 0]
     assert len(executed) == len(scored) == 3 * 4
+    assert len(previews) == 3 * 4 * 4
     checked = 0
-    for row, score in zip(executed, scored, strict=True):
-        if score == -np.inf:  # no candidate qualified: the first one was taken unscored
+    for i, (row, score) in enumerate(zip(executed, scored, strict=True)):
+        reachable = previews[4 * i : 4 * i + 4]
+        # a refused candidate is never commanded while one of the K was reachable; with all K
+        # refused the arm stays (nothing refused, no new view) and the row says so
+        assert row["reachable"]
+        assert row["no_candidate"] == (not any(reachable))
+        if score == -np.inf:  # no candidate brought a new view: a reachable one, unscored
+            assert not row["new_view"]
             continue
         checked += 1
         probs = np.array([row[f"p{k}"] for k in range(env.n_classes)])
-        value = row["max_prob"] if name == "greedy" else row["cdiff"]
+        if name == "greedy":
+            value = row["max_prob"]
+        elif name == "oracle":
+            value = row["cdiff"]
+        else:  # what the view adds to the fused belief: its max after fusing it in
+            value = fuse_probabilities([fused_before[i], probs]).max()
         assert value == pytest.approx(score, abs=1e-6)
         assert row["reachable"] and row["in_view"] and row["new_view"]
         assert probs.max() == pytest.approx(row["max_prob"])
     assert checked >= 6
     # renders: the start view and every reachable candidate, each classified once; the
-    # executed view is the candidate's (no new render, no new forward)
+    # executed view is the candidate's (no new render, no new forward); a stay renders anew
     ep = to_episodes(_table(rows))
-    assert len(previews) == 3 * 4 * 4
-    assert int(ep.renders.sum()) == 3 + sum(previews)
-    np.testing.assert_array_equal(ep.classifier_calls, ep.renders)
+    stays = sum(r["no_candidate"] for r in executed)
+    assert int(ep.renders.sum()) == 3 + sum(previews) + stays
+    assert int(ep.classifier_calls.sum()) == 3 + sum(previews) + stays
+    assert int(ep.ik_checks.sum()) == len(previews)
 
 
 def test_refused_steps_are_no_new_views_and_policies_differ(robot_env):
     env = robot_env
     starts = _starts(env, 2)
     metrics = {}
-    for name in ("start_only", "random", "sweep"):
+    for name in ("start_only", "random", "sweep", "random_blind", "sweep_blind"):
         rows = rollout(BASELINES[name](env, seed=0, steps=4), env, starts, 4, name)
         ep = to_episodes(_table(rows))
         metrics[name] = evaluate_episodes(ep, env.n_classes)
@@ -163,10 +178,22 @@ def test_refused_steps_are_no_new_views_and_policies_differ(robot_env):
     # the start pose again and again: re-rendered, but the same view, fused once
     assert metrics["start_only"]["new_views_per_episode"] == 1.0
     assert metrics["start_only"]["renders_per_episode"] == 5.0
-    assert metrics["random"]["refused_actions"] > 0.2  # much of the box is out of reach
-    assert metrics["random"]["new_views_per_episode"] < 5.0
+    # much of the box is out of reach: blind poses are often refused ...
+    assert metrics["random_blind"]["refused_actions"] > 0.2
+    assert metrics["random_blind"]["new_views_per_episode"] < 5.0
+    # ... the IK-checked baselines command none of those, and pay in IK checks instead
+    for name in ("random", "sweep"):
+        assert metrics[name]["refused_actions"] == 0.0
+        assert metrics[name]["ik_checks_per_episode"] >= 4.0
+    assert metrics["random_blind"]["ik_checks_per_episode"] == 0.0
+    # a blind draw is refused often, so the checked random needs more checks than actions
+    assert metrics["random"]["ik_checks_per_episode"] > 4.0
+    assert (
+        metrics["random"]["new_views_per_episode"]
+        > metrics["random_blind"]["new_views_per_episode"]
+    )
     cdiffs = {n: m["cdiff"]["mean"]["best"] for n, m in metrics.items()}
-    assert len(set(cdiffs.values())) == 3  # the policies see different views
+    assert len(set(cdiffs.values())) == 5  # the policies see different views
 
 
 @pytest.mark.parametrize("sampler", ["uniform", "paper"])
@@ -176,7 +203,7 @@ def test_random_baseline_draws_poses_with_the_scene_sampler(fake_classifier, sam
     cfg = load_config("tiny", ["scene.mode=objects", f"scene.rotation_sampler={sampler}"])
     env = NextBestViewEnv(cfg, classifier=fake_classifier)
     try:
-        policy = BASELINES["random"](env, seed=5)
+        policy = BASELINES["random_blind"](env, seed=5)
         actions = np.array([policy.next_action() for _ in range(4000)])
         poses = np.array([env.action_to_pose(a.astype(np.float64)) for a in actions])
         assert np.all(poses[:, :3] >= env.scene.box_lo_m - 1e-6)

@@ -251,6 +251,14 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
             f"{100 * h['accuracy_fused']:>8.1f}% {100 * h['accuracy_most_confident']:>8.1f}% "
             f"{100 * h['accuracy_best_pose_oracle']:>15.1f}%"
         )
+    best = s.strongest_baseline
+    if best and best in s.agent_minus_policy_fused:
+        d = s.agent_minus_policy_fused[best]
+        print(
+            f"strongest label-free baseline: {best}; agent minus it after {s.steps} actions "
+            f"{100 * d['difference']:+.1f} points [{100 * d['ci95'][0]:+.1f}, "
+            f"{100 * d['ci95'][1]:+.1f}] (paired)"
+        )
     print(f"per-step tables, metrics and figures in {RunLayout(run).evaluation(s.agent).dir}")
 
 

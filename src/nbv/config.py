@@ -287,6 +287,20 @@ class EnvConfig:
         "report info['visible_fraction'] each step (a second render and two segmentation masks; "
         "cost in docs/PERFORMANCE.md); off: the key is not in info",
     )
+    new_view_min_rotation_deg: float = _f(
+        15.0,
+        "a view counts as new (fused, and paid by fused_gain) only if its orientation differs "
+        "by at least this from that of every view fused before in the episode, or its position "
+        "by new_view_min_position_m; chosen from how fast the classifier's output decorrelates "
+        "with the angle (docs/ENV.md); -1 = twice the arm's IK tolerances (versions before it)",
+        lo=-1.0,
+    )
+    new_view_min_position_m: float = _f(
+        0.2,
+        "... or whose position differs by at least this (m) from every fused view's; -1 = twice "
+        "the arm's IK tolerances (versions before it)",
+        lo=-1.0,
+    )
     step_ik_restarts: int = _f(
         0,
         "random IK restarts for a step's pose before it is refused as unreachable; each costs "
@@ -362,9 +376,33 @@ class EvalConfig:
     )
     steps: int = _f(10, "actions per episode", lo=1)
     policies: tuple[str, ...] = _f(
-        ("agent", "start_only", "random", "sweep", "greedy", "oracle"), "policies and baselines"
+        (
+            "agent",
+            "start_only",
+            "random",
+            "sweep",
+            "fixed_tour",
+            "random_blind",
+            "sweep_blind",
+            "greedy",
+            "greedy_fused",
+            "oracle",
+        ),
+        "policies and baselines (nbv.policies)",
     )
     greedy_candidates: int = _f(8, "greedy look-ahead / oracle: candidate poses per step (K)", lo=1)
+    reach_tries: int = _f(
+        20,
+        "random, sweep, fixed_tour (robot mode): poses checked with the arm's IK (no render, no "
+        "classifier) before one is commanded; when none is reachable the arm stays",
+        lo=1,
+    )
+    tour_candidates: int = _f(
+        24,
+        "fixed_tour: the library of view changes (rotations of the start pose) its tour is "
+        "chosen from, on the validation starts",
+        lo=1,
+    )
 
 
 @dataclass(frozen=True)
@@ -509,6 +547,11 @@ ADDED_KEYS: dict[str, Any] = {
     "agent.select_by": "cdiff",  # before it, every agent was picked by the per-view C_diff
     "classifier.finetune_lr": None,
     "classifier.finetune_lr_step_epochs": None,
+    # before them a new view was any pose twice the IK tolerances from every fused view
+    "env.new_view_min_rotation_deg": -1.0,
+    "env.new_view_min_position_m": -1.0,
+    "eval.reach_tries": None,
+    "eval.tour_candidates": None,
 }
 
 
@@ -753,6 +796,13 @@ def validate(cfg: ExperimentConfig) -> None:
             raise ConfigError(
                 f"eval.policies: invalid value {name!r} (allowed: {', '.join(EVAL_POLICIES)})"
             )
+    for key in ("new_view_min_rotation_deg", "new_view_min_position_m"):
+        value = getattr(cfg.env, key)
+        if value < 0 and value != -1:
+            raise ConfigError(
+                f"env.{key}: invalid value {value!r} (allowed: >= 0, or -1 for twice the arm's "
+                "IK tolerances)"
+            )
     if cfg.agent.device not in ("auto", "cpu", "cuda"):
         raise ConfigError(
             f"agent.device: invalid value {cfg.agent.device!r} (allowed: auto | cpu | cuda)"
@@ -783,7 +833,18 @@ def selection_metric(cfg: ExperimentConfig) -> str:
 
 
 #: The agent and the baselines of nbv.policies (a test keeps the two lists equal).
-EVAL_POLICIES = ("agent", "start_only", "random", "sweep", "greedy", "oracle")
+EVAL_POLICIES = (
+    "agent",
+    "start_only",
+    "random",
+    "sweep",
+    "fixed_tour",
+    "random_blind",
+    "sweep_blind",
+    "greedy",
+    "greedy_fused",
+    "oracle",
+)
 
 AGENT_PRESETS = ("agent1", "agent2", "agent3", "agent4", "agent5")
 OBSERVATIONS = ("paper", "paper_code", "deployable")

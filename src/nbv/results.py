@@ -8,7 +8,7 @@ one that files written by earlier versions do not have.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -156,3 +156,9 @@ class EvalSummary(JsonRecord):
     greedy_candidates: int
     policies: dict[str, dict[str, Any]]
     agent_minus_policy_fused: dict[str, dict[str, Any]]
+    #: baseline -> after k = 0..T actions, the agent's fused accuracy minus the baseline's,
+    #: paired on the start poses ({"difference", "ci95"}); summaries before it have none
+    agent_minus_policy_fused_by_k: dict[str, list[dict[str, Any]]] = field(default_factory=dict)
+    #: the label-free baseline (deployable, not the agent) with the highest fused accuracy
+    #: after all actions: the one the headline compares the agent with first
+    strongest_baseline: str = ""

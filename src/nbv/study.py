@@ -228,6 +228,18 @@ def train_agent(
     return summary
 
 
+def evaluation_starts_config(acfg: ExperimentConfig) -> ExperimentConfig:
+    """The config the evaluation's start poses are drawn with: the validation starts' draw
+    (:func:`nbv.agent.sac.validation_starts`) from another seed, ``eval.episodes_per_object``
+    per object, so they are disjoint from the validation starts and the training episodes'
+    (tests/test_protocol.py)."""
+    return with_overrides(
+        acfg,
+        f"agent.val_episodes_per_object={acfg.eval.episodes_per_object}",
+        f"seed={acfg.seed + 7919}",
+    )
+
+
 def evaluate_agent(cfg: ExperimentConfig, run: Path, agent: str) -> EvalSummary:
     """The agent and every baseline on the same saved start poses (one list per scene mode, so
     every agent of a mode and its baselines see the same starts): ``eval/<agent>/<policy>/``
@@ -261,15 +273,15 @@ def evaluate_agent(cfg: ExperimentConfig, run: Path, agent: str) -> EvalSummary:
     files = layout.evaluation(name)
     classifier_hash = file_sha256(layout.classifier(acfg.env.classifier).best)
     try:
-        eval_cfg = with_overrides(
-            acfg,
-            f"agent.val_episodes_per_object={e.episodes_per_object}",
-            f"seed={acfg.seed + 7919}",
+        starts = validation_starts(
+            evaluation_starts_config(acfg), env.n_classes, layout.eval_starts(acfg.scene.mode)
         )
-        starts = validation_starts(eval_cfg, env.n_classes, layout.eval_starts(acfg.scene.mode))
         results: dict[str, Any] = {}
+        tour = None
         for policy_name in e.policies:
-            inputs = {"classifier_sha256": classifier_hash}
+            # protocol 2: IK-checked baselines, look-ahead that never commands a refused
+            # candidate, new views by env.new_view_min_*; metrics of protocol 1 are redone
+            inputs: dict[str, Any] = {"classifier_sha256": classifier_hash, "protocol": 2}
             if policy_name == "agent":
                 inputs["agent_sha256"] = file_sha256(best)
             if files.metrics(policy_name).exists():
@@ -290,8 +302,17 @@ def evaluate_agent(cfg: ExperimentConfig, run: Path, agent: str) -> EvalSummary:
                         f"train --agent {agent} --run {run}`"
                     ) from None
             else:
+                kwargs: dict[str, Any] = {}
+                if policy_name == "fixed_tour":
+                    tour = tour or _fixed_tour(acfg, run, name, env, classifier_hash)
+                    kwargs["tour"] = tour
                 policy = BASELINES[policy_name](
-                    env, seed=acfg.seed, candidates=e.greedy_candidates, steps=e.steps
+                    env,
+                    seed=acfg.seed,
+                    candidates=e.greedy_candidates,
+                    steps=e.steps,
+                    reach_tries=e.reach_tries,
+                    **kwargs,
                 )
             bar = tqdm(
                 total=len(starts["object"]),
@@ -334,16 +355,34 @@ def evaluate_agent(cfg: ExperimentConfig, run: Path, agent: str) -> EvalSummary:
             f"{name}: best-pose outputs",
             cfg.seed,
         )
-    paired = {}
+    paired, paired_by_k = {}, {}
     if "agent" in results:  # the agent against each baseline, episode by episode
         from nbv.evaluate.metrics import paired_difference
 
-        agent_correct = results["agent"]["correct_fused"]
-        paired = {
-            p: paired_difference(agent_correct, m["correct_fused"])
+        agent = results["agent"]
+        same = [
+            p
             for p, m in results.items()
-            if p != "agent" and m["episode_object"] == results["agent"]["episode_object"]
+            if p != "agent" and m["episode_object"] == agent["episode_object"]
+        ]
+        paired = {
+            p: paired_difference(agent["correct_fused"], results[p]["correct_fused"]) for p in same
         }
+        paired_by_k = {
+            p: [
+                paired_difference(a, b)
+                for a, b in zip(
+                    agent["correct_fused_by_k"], results[p]["correct_fused_by_k"], strict=True
+                )
+            ]
+            for p in same
+        }
+    label_free = {
+        p: m["accuracy_vs_actions"]["fused"][-1]
+        for p, m in results.items()
+        if p != "agent" and m["deployable"]
+    }
+    strongest = max(label_free, key=lambda p: label_free[p]) if label_free else ""
     summary = EvalSummary(
         agent=name,
         preset=cfg.name,
@@ -355,11 +394,41 @@ def evaluate_agent(cfg: ExperimentConfig, run: Path, agent: str) -> EvalSummary:
         greedy_candidates=e.greedy_candidates,
         policies={p: _headline(m) for p, m in results.items()},
         agent_minus_policy_fused=paired,
+        agent_minus_policy_fused_by_k=paired_by_k,
+        strongest_baseline=strongest,
     )
     summary.to_json(files.summary)
     _log_evaluation(layout, name, summary)
     record_time(run, f"eval_{name}", time.perf_counter() - t0)
     return summary
+
+
+def _fixed_tour(
+    acfg: ExperimentConfig, run: Path, name: str, env: Any, classifier_hash: str
+) -> dict[str, Any]:
+    """The fixed tour of agent ``name``'s evaluation (``eval/<agent>/fixed_tour/tour.json``):
+    chosen on the mode's validation starts (the agents' own, never the evaluation's) with the
+    env's classifier; remade when the classifier changed."""
+    from nbv.agent.sac import validation_starts
+    from nbv.io import read_json
+    from nbv.policies.tour import make_tour
+
+    files = RunLayout(run).evaluation(name)
+    path = files.dir / "fixed_tour" / "tour.json"
+    inputs = {"classifier_sha256": classifier_hash, "protocol": 2}
+    if path.exists():
+        stored = read_json(path, "fixed tour")
+        if isinstance(stored, dict) and stored.get("inputs") == inputs:
+            return stored
+    starts = validation_starts(
+        acfg, env.n_classes, RunLayout(run).validation_starts(acfg.scene.mode)
+    )
+    log(f"[eval {name}/fixed_tour] choosing the tour on {len(starts['object'])} validation starts")
+    tour = make_tour(env, starts, acfg.eval.steps, acfg.eval.tour_candidates, acfg.seed)
+    tour["inputs"] = inputs
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(path, tour)
+    return tour
 
 
 def _log_evaluation(layout: RunLayout, agent: str, summary: EvalSummary) -> None:
@@ -396,6 +465,8 @@ def _headline(m: dict[str, Any]) -> dict[str, Any]:
         "out_of_view_actions",
         "renders_per_episode",
         "classifier_calls_per_episode",
+        "ik_checks_per_episode",
+        "no_candidate_actions",
         "accuracy_start_view",
         "accuracy_best_pose_oracle",
     )
@@ -406,6 +477,7 @@ def _headline(m: dict[str, Any]) -> dict[str, Any]:
         "accuracy_most_confident": av["most_confident"][-1],
         "accuracy_fused": av["fused"][-1],
         "accuracy_fused_ci95": m["accuracy_vs_actions_ci95"]["fused"][-1],
+        "accuracy_fused_vs_actions": av["fused"],
     }
 
 

@@ -41,6 +41,7 @@ class Preview(NamedTuple):
     in_view: bool
     probabilities: np.ndarray | None  # None: the pose would be refused (no new view)
     achieved_pose: np.ndarray
+    new_view: bool = False  # the step would bring a new view (reached, in view, not seen)
 
 
 class ProbabilityModel(Protocol):
@@ -121,8 +122,10 @@ class NextBestViewEnv(gym.Env):
     commanded pose), ``refused`` (it did not move: the view is unchanged; with ``unreachable:
     closest`` never, the arm goes to the closest pose and the miss is in
     ``position_error_m``/``orientation_error_deg``), ``in_view``, ``new_view`` (this step brought a new view that was fused:
-    reached, in view, and not from the pose of a view fused before),
-    and the episode's ``renders`` and ``classifier_calls`` so far (:meth:`look_ahead` included).
+    reached, in view, and at least ``env.new_view_min_rotation_deg`` or
+    ``env.new_view_min_position_m`` from the pose of every view fused before), and the
+    episode's ``renders``, ``classifier_calls`` (:meth:`look_ahead` included) and ``ik_checks``
+    (IK solves outside the steps: :meth:`check_reachable` and :meth:`look_ahead`) so far.
 
     ## Starting State
     The next object (``object_order``: ascending, descending or random) at a random pose of the
@@ -235,6 +238,9 @@ class NextBestViewEnv(gym.Env):
         self._preview_probs: np.ndarray | None = None
         self._renders = 0  # this episode's renders and classifications (look-ahead included)
         self._calls = 0
+        self._ik_checks = 0  # this episode's IK solves outside its steps (checks, look-ahead)
+        # check_reachable's solutions: a step with the same action executes them
+        self._checked: dict[bytes, tuple[PoseResult, SceneState]] = {}
         self._previews: dict[
             bytes, tuple[PoseResult, View | None, SceneState, np.ndarray | None]
         ] = {}
@@ -299,6 +305,7 @@ class NextBestViewEnv(gym.Env):
             raise RuntimeError("look_ahead() needs reset() first and no step half done")
         a, _ = self._check_action(action)
         before = self.scene.state()
+        self._ik_checks += 1
         try:
             result = self._move(self.action_to_pose(a))
             view, probs = None, None
@@ -312,12 +319,38 @@ class NextBestViewEnv(gym.Env):
         finally:
             self.scene.restore(before)
         self._previews[a.tobytes()] = (result, view, after, probs)
+        in_view = bool(view is not None and view.in_view)
         return Preview(
             self._moved(result),
-            bool(view is not None and view.in_view),
+            in_view,
             probs,
             result.achieved.copy(),
+            in_view and not self._seen_from(result.achieved),
         )
+
+    def check_reachable(self, action: Any) -> bool:
+        """Whether the arm reaches the pose of ``action`` now: the step's own IK solve (from
+        the current joints, ``env.step_ik_restarts``), then the arm is put back. No render, no
+        classifier, no label: what a real arm's controller checks before it moves. A ``step``
+        with the same action right after executes that solution (no second solve). Counted in
+        ``info["ik_checks"]``. In objects mode every pose is reachable (nothing is counted)."""
+        if self._view is None or self._pending:
+            raise RuntimeError("check_reachable() needs reset() first and no step half done")
+        a, _ = self._check_action(action)
+        if self.scene.arm is None:  # objects mode: no arm, nothing to check
+            return True
+        key = a.tobytes()
+        if key in self._checked:
+            return self._moved(self._checked[key][0])
+        self._ik_checks += 1
+        before = self.scene.state()
+        try:
+            result = self._move(self.action_to_pose(a))
+            after = self.scene.state()
+        finally:
+            self.scene.restore(before)
+        self._checked[key] = (result, after)
+        return self._moved(result)
 
     def _classified(self, probs: np.ndarray | None) -> None:
         """Take the classifier's probabilities for the view just rendered (None: no new image).
@@ -342,13 +375,25 @@ class NextBestViewEnv(gym.Env):
                 self._fused = fuse_probabilities([self._fused, self._probs])
                 self._fused_poses.append(pose)
 
+    def new_view_thresholds(self) -> tuple[float, float]:
+        """(degrees, metres): a view is new when its orientation differs by at least the first
+        or its position by at least the second from every fused view's
+        (``env.new_view_min_rotation_deg`` / ``_position_m``; -1: twice the IK tolerances)."""
+        e, arm = self.cfg.env, self.cfg.scene.arm
+        deg = e.new_view_min_rotation_deg
+        metres = e.new_view_min_position_m
+        return (
+            2 * arm.orientation_tolerance_deg if deg == -1 else deg,
+            2 * arm.position_tolerance_m if metres == -1 else metres,
+        )
+
     def _seen_from(self, pose: np.ndarray) -> bool:
-        """Whether a fused view was seen from (nearly) this pose: twice the IK tolerances, so the
-        same pose commanded again is the same view, not a new one."""
-        arm = self.cfg.scene.arm
+        """Whether a fused view was seen from nearly this pose (closer than both
+        :meth:`new_view_thresholds`): a turn of a few degrees or a shift of a few millimetres
+        is the same view, not a new one."""
+        deg, metres = self.new_view_thresholds()
         return any(
-            np.linalg.norm(p[:3] - pose[:3]) <= 2 * arm.position_tolerance_m
-            and quat_angle_deg(p[3:], pose[3:]) <= 2 * arm.orientation_tolerance_deg
+            np.linalg.norm(p[:3] - pose[:3]) < metres and quat_angle_deg(p[3:], pose[3:]) < deg
             for p in self._fused_poses
         )
 
@@ -359,6 +404,17 @@ class NextBestViewEnv(gym.Env):
     def view_image(self) -> np.ndarray | None:
         """The classifier's current view (H, W, 3) uint8: after a refused step, the old one."""
         return None if self._view is None else self._view.image.copy()
+
+    @property
+    def achieved_pose(self) -> np.ndarray:
+        """Where the object is now (7,): the last reached pose (after a refused step, the old)."""
+        assert self._view is not None
+        return self._view.pose.achieved.copy()
+
+    @property
+    def fused_probabilities(self) -> np.ndarray:
+        """The class probabilities fused over the episode's new views so far (C,)."""
+        return self._fused.copy()
 
     @property
     def true_class(self) -> int:
@@ -410,6 +466,7 @@ class NextBestViewEnv(gym.Env):
             "new_view": self._new_view,
             "renders": self._renders,
             "classifier_calls": self._calls,
+            "ik_checks": self._ik_checks,
         }
         if self.cfg.env.visible_fraction:
             info["visible_fraction"] = v.visible_fraction
@@ -496,9 +553,10 @@ class NextBestViewEnv(gym.Env):
         self._object = int(options["object"]) if "object" in options else self._next_object()
         self.scene.set_object(self._object)
         self._steps = 0
-        self._renders = self._calls = 0
+        self._renders = self._calls = self._ik_checks = 0
         self._preview_probs = None
         self._previews.clear()
+        self._checked.clear()
         if "pose" in options:
             pose = np.asarray(options["pose"], dtype=np.float64)
             self._view = self._observe(self.scene.move_to(pose, warm_start=False))
@@ -526,8 +584,16 @@ class NextBestViewEnv(gym.Env):
         self._steps += 1
         self._clipped = clipped
         previewed = self._previews.pop(a.tobytes(), None)
+        checked = self._checked.pop(a.tobytes(), None)
         self._previews.clear()  # the arm moves: every other preview is stale
-        if previewed is None:
+        self._checked.clear()
+        if previewed is None and checked is not None:  # check_reachable solved it already
+            result, state = checked
+            if self._moved(result):
+                self.scene.restore(state)
+            view = self._observe(result) if self._moved(result) else None
+            self._preview_probs = None
+        elif previewed is None:
             result = self._move(self.action_to_pose(a))
             view = self._observe(result) if self._moved(result) else None
             self._preview_probs = None

@@ -34,6 +34,8 @@ class Episodes(NamedTuple):
     renders: np.ndarray  # (E,) renders in the episode (look-ahead included)
     classifier_calls: np.ndarray  # (E,) images classified in the episode (look-ahead included)
     present: np.ndarray  # (E, T+1) bool: False for the padding of an episode that ended early
+    ik_checks: np.ndarray | None = None  # (E,) IK solves outside the steps (None: not recorded)
+    no_candidate: np.ndarray | None = None  # (E, T+1) bool: the policy stayed, all refused
 
 
 _STEP_COLUMNS = ("cdiff", "conf_true", "max_prob", "pred", "new_view", "reachable", "in_view")
@@ -67,9 +69,15 @@ def to_episodes(table: dict[str, np.ndarray]) -> Episodes:
     true = np.zeros(E, dtype=np.int64)
     true[inverse] = table["true_class"]
     counters = {}
-    for k in ("renders", "classifier_calls"):
+    for k in ("renders", "classifier_calls", "ik_checks"):
+        if k not in table:  # steps.csv written before the column existed
+            continue
         counters[k] = np.zeros(E, dtype=np.int64)
         np.maximum.at(counters[k], inverse, np.asarray(table[k], dtype=np.int64))
+    no_candidate = None
+    if "no_candidate" in table:
+        no_candidate = np.zeros((E, T), dtype=bool)
+        no_candidate[inverse, steps] = np.asarray(table["no_candidate"], dtype=bool)
     return Episodes(
         uniq[:, 0].astype(np.int64),
         true,
@@ -84,6 +92,8 @@ def to_episodes(table: dict[str, np.ndarray]) -> Episodes:
         counters["renders"],
         counters["classifier_calls"],
         present,
+        counters.get("ik_checks"),
+        no_candidate,
     )
 
 
@@ -200,6 +210,10 @@ def evaluate_episodes(ep: Episodes, n_classes: int) -> dict[str, Any]:
         "out_of_view_actions": float(np.mean((reached & ~ep.in_view[:, 1:])[taken])),
         "renders_per_episode": float(ep.renders.mean()),
         "classifier_calls_per_episode": float(ep.classifier_calls.mean()),
+        "ik_checks_per_episode": float(ep.ik_checks.mean()) if ep.ik_checks is not None else 0.0,
+        "no_candidate_actions": (
+            float(np.mean(ep.no_candidate[:, 1:][taken])) if ep.no_candidate is not None else 0.0
+        ),
         "cdiff": paper_table(ep, "cdiff"),
         "conf_true": paper_table(ep, "conf_true"),
         "accuracy_start_view": float(np.mean(ep.pred[:, 0] == ep.true)),
@@ -210,6 +224,10 @@ def evaluate_episodes(ep: Episodes, n_classes: int) -> dict[str, Any]:
         # per episode (in the order of the start poses): for paired comparisons between policies
         "episode_object": ep.object.tolist(),
         "correct_fused": (decide(ep, T, "fused") == ep.true).astype(int).tolist(),
+        # per action count k = 0..T, per episode: for paired intervals after k actions
+        "correct_fused_by_k": [
+            (decide(ep, k, "fused") == ep.true).astype(int).tolist() for k in range(T + 1)
+        ],
     }
 
 

@@ -108,6 +108,7 @@ def _seed_metrics(runs: list[Path]) -> _PerRun:
                     kept = {k: m[k] for k in _SEED_KEYS if k in m}
                     by_agent.setdefault(s.agent, {})[policy] = {
                         **kept,
+                        "deployable": bool(m.get("deployable", False)),
                         "curves": m["accuracy_vs_actions"],
                     }
         out.append(by_agent)
@@ -232,6 +233,22 @@ def seed_table(runs: list[Path]) -> list[str]:
         ]
     lines += _refusal_rows(per_run, over)
     diffs = _across_runs(_paired(fused))
+    strongest = _strongest_over_runs(per_run, acc)
+    if strongest and diffs:
+        head_rows = {a: {p: diffs[a][p]} for a, p in strongest.items() if p in diffs.get(a, {})}
+        lines = [
+            "The agent minus the strongest label-free baseline (no label, no simulator "
+            "look-ahead; the one with the highest mean fused accuracy after all actions over the "
+            "runs), points of fused accuracy after k actions, paired on each run's start poses: "
+            "each run's difference, then mean [95 % t-interval over the runs]; **bold**: the "
+            "interval is above zero.",
+            "",
+            f"| agent | minus | runs | {head} |",
+            f"|---|---|---|{rule}|",
+            *_seed_rows(head_rows, ks, _difference_cell),
+            "",
+            *lines,
+        ]
     if diffs:
         lines += [
             "",
@@ -245,6 +262,30 @@ def seed_table(runs: list[Path]) -> list[str]:
             *_seed_rows(diffs, ks, _difference_cell),
         ]
     return lines + [""]
+
+
+def _strongest_over_runs(
+    per_run: _PerRun, acc: dict[str, dict[str, list[list[float]]]]
+) -> dict[str, str]:
+    """agent -> its strongest label-free baseline over the runs: of the deployable policies
+    other than the agent, the highest mean fused accuracy after all actions."""
+    deployable = {
+        (agent, policy)
+        for by_agent in per_run
+        for agent, by_policy in by_agent.items()
+        for policy, m in by_policy.items()
+        if m.get("deployable") and policy != "agent"
+    }
+    out = {}
+    for agent, by_policy in acc.items():
+        means = {
+            p: float(np.mean([c[-1] for c in cs]))
+            for p, cs in by_policy.items()
+            if (agent, p) in deployable
+        }
+        if means and "agent" in by_policy:
+            out[agent] = max(means, key=lambda p: means[p])
+    return out
 
 
 def _refusal_rows(per_run: _PerRun, over: str) -> list[str]:
@@ -391,50 +432,139 @@ def _knows(h: dict[str, Any]) -> str:
     return "deployable" if not used else "uses " + ", ".join(used)
 
 
+#: the numbers of actions the headline compares the agent with the strongest baseline after
+HEADLINE_KS = (1, 2, 3)
+
+
+def strongest_baseline(s: EvalSummary) -> str:
+    """The label-free baseline (deployable, not the agent) of an evaluation with the highest
+    fused accuracy after all actions ('' if none)."""
+    if s.strongest_baseline:
+        return s.strongest_baseline
+    label_free = {p: h for p, h in s.policies.items() if p != "agent" and h.get("deployable")}
+    return max(label_free, key=lambda p: label_free[p]["accuracy_fused"]) if label_free else ""
+
+
+def _diff_cell(d: dict[str, Any] | None) -> str:
+    if not d:
+        return "-"
+    cell = f"{100 * d['difference']:+.1f} [{100 * d['ci95'][0]:+.1f}, {100 * d['ci95'][1]:+.1f}]"
+    return f"**{cell}**" if d["ci95"][0] > 0 else cell
+
+
+def _verdict(agent: str, best: str, diffs: list[tuple[int, dict[str, Any]]]) -> str:
+    """One plain sentence: after which action counts the agent beats ``best`` (paired interval
+    above zero), trails it (below zero), or neither."""
+    ahead = [k for k, d in diffs if d["ci95"][0] > 0]
+    behind = [k for k, d in diffs if d["ci95"][1] < 0]
+    ks = ", ".join(str(k) for k, _ in diffs)
+    if len(ahead) == len(diffs):
+        return f"{agent} beats {best}, the strongest label-free baseline, after k = {ks} actions."
+    parts = []
+    if ahead:
+        parts.append(f"beats it after k = {', '.join(map(str, ahead))}")
+    if behind:
+        parts.append(f"is behind it after k = {', '.join(map(str, behind))}")
+    rest = [k for k, _ in diffs if k not in ahead and k not in behind]
+    if rest:
+        parts.append(f"shows no detected difference after k = {', '.join(map(str, rest))}")
+    return (
+        f"{agent} does not beat {best}, the strongest label-free baseline, at every k: it "
+        + "; ".join(parts)
+        + " actions (paired 95 % intervals over the start poses)."
+    )
+
+
 def headline(summaries: list[EvalSummary]) -> list[str]:
-    """The comparison that matters: each deployable agent against random views and the fixed
-    sweep on the same start poses (label-free decisions), with the paired difference."""
+    """The comparison that matters: each deployable agent against the strongest label-free
+    baseline of its evaluation (highest fused accuracy after all actions), paired after k = 1,
+    2, 3 and all actions, in one sentence and a table; then every label-free policy (and the
+    look-ahead greedy, named as using the simulator) after all actions."""
+    out: list[str] = []
+    rows = []
+    for s in summaries:
+        if s.observation != "deployable" or "agent" not in s.policies:
+            continue
+        best = strongest_baseline(s)
+        if not best:
+            continue
+        a, b = s.policies["agent"], s.policies[best]
+        by_k = s.agent_minus_policy_fused_by_k.get(best, [])
+        ks = [k for k in HEADLINE_KS if k < s.steps] + [s.steps]
+        diffs = [(k, by_k[k]) for k in ks if k < len(by_k)]
+        out += [_verdict(s.agent, best, diffs), ""] if diffs else []
+        for k in ks:
+            rows.append(
+                f"| {s.mode} | {s.agent} | {best} | {k} | "
+                f"{_pct(_at(a, k))} | {_pct(_at(b, k))} | "
+                f"{_diff_cell(by_k[k] if k < len(by_k) else None)} |"
+            )
+    if not rows:
+        return [
+            "No deployable agent evaluated yet (e.g. `nbv evaluate --agent agent5-deployable`): "
+            "the headline compares those with the strongest label-free baseline.",
+            "",
+        ]
+    lines = [
+        "## Headline: label-free agents against the strongest label-free baseline",
+        "",
+        *out,
+        "Fused accuracy % after k actions (the probabilities of the new views so far, "
+        "multiplied: a decision a deployed system can make), every policy on the same start "
+        "poses of its mode. The strongest label-free baseline is the one of the evaluation "
+        "with the highest fused accuracy after all actions (no label, no simulator look-ahead; "
+        "the arm's IK check is allowed, as a real controller has it).",
+        "",
+        "| mode | agent | strongest label-free baseline | actions k | agent | baseline | agent minus baseline, paired [95 % CI] |",
+        "|---|---|---|---|---|---|---|",
+        *rows,
+        "",
+        "Paired: the start poses resampled together for the agent and the baseline (one "
+        "training seed; `nbv report --seeds` gives the spread over training runs); **bold**: "
+        "the interval is above zero.",
+        "",
+    ]
+    return lines + _all_policies(summaries)
+
+
+def _at(h: dict[str, Any], k: int) -> float | None:
+    curve = h.get("accuracy_fused_vs_actions")
+    if curve is None:
+        return h["accuracy_fused"] if k == -1 else None
+    return curve[k] if k < len(curve) else None
+
+
+def _all_policies(summaries: list[EvalSummary]) -> list[str]:
     rows = []
     for s in summaries:
         if s.observation != "deployable":
             continue
         paired = s.agent_minus_policy_fused
-        for p in ("agent", "random", "sweep"):
-            h = s.policies.get(p)
-            if h is None:
+        for p, h in s.policies.items():
+            if not (h.get("deployable") or p == "greedy_fused"):
                 continue
             label = f"{s.agent} (learned)" if p == "agent" else p
-            d = paired.get(p)
-            diff = (
-                f"{100 * d['difference']:+.1f} [{100 * d['ci95'][0]:+.1f}, {100 * d['ci95'][1]:+.1f}]"
-                if d
-                else "-"
-            )
+            if not h.get("deployable"):
+                label += " (uses the simulator)"
             rows.append(
-                f"| {s.mode} | {label} | {_pct(h['accuracy_fused'])}{_ci(h)} | {diff} | "
-                f"{_pct(h['accuracy_most_confident'])} | {h['new_views_per_episode']:.1f} | "
-                f"{_pct(h['refused_actions'])} |"
+                f"| {s.mode} | {label} | {_pct(h['accuracy_fused'])}{_ci(h)} | "
+                f"{_diff_cell(paired.get(p))} | {_pct(h['accuracy_most_confident'])} | "
+                f"{h['new_views_per_episode']:.1f} | {_pct(h['refused_actions'])} | "
+                f"{h.get('ik_checks_per_episode', 0.0):.1f} |"
             )
-    if not rows:
-        return [
-            "No deployable agent evaluated yet (e.g. `nbv evaluate --agent agent5-deployable`): "
-            "the headline compares those with random views and the sweep.",
-            "",
-        ]
     return [
-        "## Headline: label-free agents against random views and a fixed sweep",
+        "Every label-free policy after all actions (and the fused greedy look-ahead, which "
+        "renders candidates it does not take: an upper reference, not deployable).",
         "",
-        "Accuracy % after all actions with decisions a deployed system can make (no label, no "
-        "simulator look-ahead), every policy on the same start poses of its mode.",
-        "",
-        "| mode | policy | fused probabilities [95 % CI] | agent minus this policy, paired [95 % CI] | most confident view | new views / episode | refused actions % |",
-        "|---|---|---|---|---|---|---|",
+        "| mode | policy | fused accuracy % [95 % CI] | agent minus this policy, paired [95 % CI] | most confident view % | new views / episode | refused actions % | IK checks / episode |",
+        "|---|---|---|---|---|---|---|---|",
         *rows,
         "",
-        "Brackets: 95 % bootstrap intervals over the start poses (one training seed; `nbv report "
-        "--seeds` gives the spread over training runs). The paired column resamples the start "
-        "poses together for the agent and the baseline: an interval that contains 0 means no "
-        "difference was detected; the per-policy intervals cannot show that.",
+        "New views: the start view and each action that reached its pose with the object in "
+        "view at least `env.new_view_min_rotation_deg` (or `_position_m`) from every view "
+        "fused before; only those are fused. Refused actions: poses the arm could not reach "
+        "(the view stays). IK checks: the arm's reachability checks before commanding a pose "
+        "(no render, no classifier).",
         "",
     ]
 
@@ -516,16 +646,20 @@ def agent_section(run: Path, s: EvalSummary) -> list[str]:
         "what each policy knows and what it cost per episode (renders and classifier calls "
         "include the look-ahead). Only the fused and most-confident columns are decisions a "
         "deployed system could make, and only by a policy marked deployable. New views: the "
-        "start view and each action that the arm reached with the object fully in view from a "
-        "pose not seen before; the label-free decisions use only those.",
+        "start view and each action that the arm reached with the object fully in view, turned "
+        "or moved far enough from every view fused before (env.new_view_min_rotation_deg, "
+        "env.new_view_min_position_m); the label-free decisions use only those. IK checks: "
+        "the arm's reachability checks before commanding a pose (no render, no classifier); "
+        "the look-ahead's IK solves are counted there too.",
         "",
-        "| policy | what it does | what it knows | new views | refused % | renders | classifier calls | fused [95 % CI] | most confident view | start view only | best pose by C_diff (oracle) | mean best C_diff |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| policy | what it does | what it knows | new views | refused % | IK checks | renders | classifier calls | fused [95 % CI] | most confident view | start view only | best pose by C_diff (oracle) | mean best C_diff |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for p, h in s.policies.items():
         out.append(
             f"| {p} | {h['description']} | {_knows(h)} | {h['new_views_per_episode']:.1f} | "
-            f"{_pct(h['refused_actions'])} | {h['renders_per_episode']:.1f} | "
+            f"{_pct(h['refused_actions'])} | {h.get('ik_checks_per_episode', 0.0):.1f} | "
+            f"{h['renders_per_episode']:.1f} | "
             f"{h['classifier_calls_per_episode']:.1f} | {_pct(h['accuracy_fused'])}{_ci(h)} | "
             f"{_pct(h['accuracy_most_confident'])} | {_pct(h['accuracy_start_view'])} | "
             f"{_pct(h['accuracy_best_pose_oracle'])} | {h['cdiff']['best']:+.3f} |"

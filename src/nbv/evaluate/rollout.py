@@ -27,9 +27,11 @@ def rollout(
 
     One row per step, step 0 = the start pose, with the label-free quantities (predicted class,
     max probability, all probabilities), the label-based ones (true-class confidence, C_diff),
-    whether the step brought a new view (``new_view``: False when the pose was refused or the
-    object is cut by the image border) and the episode's renders and classifier calls so far,
-    so every table can be recomputed from the rows.
+    whether the step brought a new view (``new_view``: False when the pose was refused, the
+    object is cut by the image border or the pose is too close to a fused view's), the
+    episode's renders, classifier calls and IK checks so far, and ``no_candidate`` (a
+    baseline's IK check refused every pose it tried, so it stayed), so every table can be
+    recomputed from the rows.
     """
     rows: list[dict[str, Any]] = []
     episode_of_object: dict[int, int] = {}
@@ -44,7 +46,7 @@ def rollout(
         for t in range(1, steps + 1):
             action, _ = policy.predict(obs, deterministic=True)
             obs, _, terminated, _, info = env.step(action)
-            rows.append(_row(name, obj, episode, t, info))
+            rows.append(_row(name, obj, episode, t, info, getattr(policy, "no_candidate", False)))
             if terminated:
                 break
         if progress:
@@ -52,7 +54,14 @@ def rollout(
     return rows
 
 
-def _row(policy: str, obj: int, episode: int, step: int, info: dict[str, Any]) -> dict[str, Any]:
+def _row(
+    policy: str,
+    obj: int,
+    episode: int,
+    step: int,
+    info: dict[str, Any],
+    no_candidate: bool = False,
+) -> dict[str, Any]:
     probs = np.asarray(info["probabilities"], dtype=np.float64)
     row: dict[str, Any] = {
         "policy": policy,
@@ -69,6 +78,9 @@ def _row(policy: str, obj: int, episode: int, step: int, info: dict[str, Any]) -
         "new_view": bool(info["new_view"]),
         "renders": int(info["renders"]),
         "classifier_calls": int(info["classifier_calls"]),
+        "ik_checks": int(info.get("ik_checks", 0)),
+        # a baseline found no acceptable candidate (all refused by the IK check) and stayed
+        "no_candidate": bool(no_candidate),
     }
     row.update({c: float(v) for c, v in zip(POSE_COLUMNS, info["achieved_pose"], strict=True)})
     row.update({f"p{k}": float(p) for k, p in enumerate(probs)})

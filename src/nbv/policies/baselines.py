@@ -8,11 +8,13 @@ choose: it is an upper bound, not a deployable policy.
 
 from __future__ import annotations
 
+import itertools
+from collections.abc import Iterable
 from typing import Any, NamedTuple
 
 import numpy as np
 
-from nbv.classifier.metrics import confidence_difference
+from nbv.classifier.metrics import confidence_difference, fuse_probabilities
 from nbv.geometry import axis_angle_to_quat, quat_multiply
 
 
@@ -30,12 +32,17 @@ class Knowledge(NamedTuple):
 
 
 #: What each policy knows (shown in the report next to its numbers); the agent's depends on its
-#: observation (:func:`knowledge`).
+#: observation (:func:`knowledge`). The arm's own IK check (``random``, ``sweep``, ``fixed_tour``)
+#: is no knowledge a deployed arm lacks: its controller checks a pose before it moves.
 KNOWLEDGE = {
     "start_only": Knowledge(False, False, False),
     "random": Knowledge(False, False, False),
     "sweep": Knowledge(False, False, False),
+    "fixed_tour": Knowledge(False, False, False),
+    "random_blind": Knowledge(False, False, False),
+    "sweep_blind": Knowledge(False, False, False),
     "greedy": Knowledge(False, False, True),
+    "greedy_fused": Knowledge(False, False, True),
     "oracle": Knowledge(False, True, True),
 }
 
@@ -43,9 +50,13 @@ KNOWLEDGE = {
 DESCRIPTIONS = {
     "agent": "the learned SAC policy",
     "start_only": "stays at the start pose (one view, repeated)",
-    "random": "random poses from the scene's rotation sampler (scene.rotation_sampler) and uniform positions in the action box",
-    "sweep": "a fixed sweep: the start pose turned about the vertical axis in equal steps",
-    "greedy": "greedy one-step look-ahead over K rendered candidates, most confident view (uses the simulator)",
+    "random": "random poses (scene.rotation_sampler, uniform positions in the action box), each checked with the arm's IK first; the first reachable one is commanded (eval.reach_tries)",
+    "sweep": "the start pose turned about the vertical axis in equal steps, each turn checked with the arm's IK; an unreachable turn is replaced by the nearest reachable one",
+    "fixed_tour": "a fixed sequence of turns of the start pose, chosen by the run's classifier on the validation starts, applied unchanged at test (IK-checked, the next-ranked turn when one is unreachable)",
+    "random_blind": "random poses commanded without checking reachability (the paper's random baseline; refused poses waste the action)",
+    "sweep_blind": "the fixed sweep commanded without checking reachability",
+    "greedy": "greedy one-step look-ahead over K rendered candidates, most confident single view (uses the simulator)",
+    "greedy_fused": "greedy one-step look-ahead over K rendered candidates, the one whose view makes the fused belief most confident (uses the simulator)",
     "oracle": "best of K rendered candidates by the true-class confidence difference (uses the simulator and the label)",
 }
 
@@ -58,30 +69,60 @@ def knowledge(policy: str, observation: str = "deployable") -> Knowledge:
 
 
 class Baseline:
-    """Base class: ``reset(info)`` at the start of each episode, then ``predict`` per step."""
+    """Base class: ``reset(info)`` at the start of each episode, then ``predict`` per step.
+
+    ``no_candidate`` is True after a step where the policy found no acceptable pose (every pose
+    it tried was refused by the IK check) and stayed where it was; the rollout records it."""
 
     name = "baseline"
 
-    def __init__(self, env: Any, seed: int = 0, candidates: int = 8, steps: int = 10) -> None:
+    def __init__(
+        self,
+        env: Any,
+        seed: int = 0,
+        candidates: int = 8,
+        steps: int = 10,
+        reach_tries: int = 20,
+    ) -> None:
         if env.cfg.env.action_mode != "absolute":
             raise ValueError("baselines command absolute poses (env.action_mode=absolute)")
         self.env = env
         self.rng = np.random.default_rng(seed)
         self.candidates = candidates
         self.steps = steps
+        self.reach_tries = reach_tries
         self.start_pose = np.zeros(7)
+        self.pose = np.zeros(7)  # the achieved pose now
         self.t = 0
+        self.no_candidate = False
 
     def reset(self, info: dict[str, Any]) -> None:
         self.start_pose = np.asarray(info["achieved_pose"], dtype=np.float64)
+        self.pose = self.start_pose.copy()
         self.t = 0
 
     def predict(self, obs: np.ndarray, deterministic: bool = True) -> tuple[np.ndarray, None]:
         self.t += 1
+        self.no_candidate = False
+        self.pose = self.env.achieved_pose
         return self.next_action(), None
 
     def next_action(self) -> np.ndarray:
         raise NotImplementedError
+
+    def stay(self) -> np.ndarray:
+        """The action that keeps the arm where it is (no new view, but nothing refused)."""
+        self.no_candidate = True
+        return self.env.box.from_pose(self.pose)
+
+    def first_reachable(self, poses: Iterable[np.ndarray]) -> np.ndarray:
+        """The first of ``poses`` (at most ``reach_tries``) the arm's IK check accepts, as an
+        action; none: stay."""
+        for pose in itertools.islice(poses, self.reach_tries):
+            action = self.env.box.from_pose(pose)
+            if self.env.check_reachable(action):
+                return action
+        return self.stay()
 
 
 class StartOnly(Baseline):
@@ -91,28 +132,61 @@ class StartOnly(Baseline):
         return self.env.box.from_pose(self.start_pose)
 
 
-class RandomViews(Baseline):
-    name = "random"
+class RandomBlind(Baseline):
+    name = "random_blind"
 
     def next_action(self) -> np.ndarray:
         return self.env.box.from_pose(self.env.scene.sample_poses(self.rng, 1)[0])
 
 
-class Sweep(Baseline):
+class RandomViews(Baseline):
+    name = "random"
+
+    def next_action(self) -> np.ndarray:
+        draws = (self.env.scene.sample_poses(self.rng, 1)[0] for _ in itertools.count())
+        return self.first_reachable(draws)
+
+
+def turned(pose: np.ndarray, rotation: np.ndarray) -> np.ndarray:
+    """``pose`` with its orientation turned by the quaternion ``rotation`` (in the world frame,
+    about the object's origin): the same position."""
+    return np.concatenate([pose[:3], quat_multiply(rotation, pose[3:7])])
+
+
+class SweepBlind(Baseline):
+    name = "sweep_blind"
+
+    def angle(self) -> float:
+        return 2.0 * np.pi * self.t / (self.steps + 1)
+
+    def next_action(self) -> np.ndarray:
+        turn = axis_angle_to_quat(np.array([0.0, 0.0, 1.0]), self.angle())
+        return self.env.box.from_pose(turned(self.start_pose, turn))
+
+
+class Sweep(SweepBlind):
+    """The sweep's turn of this step; when the arm cannot reach it, the nearest turn (about the
+    same axis, 5 degrees further each try, alternating sides) it can."""
+
     name = "sweep"
 
     def next_action(self) -> np.ndarray:
-        turn = axis_angle_to_quat(
-            np.array([0.0, 0.0, 1.0]), 2.0 * np.pi * self.t / (self.steps + 1)
+        z = np.array([0.0, 0.0, 1.0])
+        offsets = (
+            np.radians(5.0) * (1 + j // 2) * (1 if j % 2 == 0 else -1) for j in itertools.count()
         )
-        pose = np.concatenate([self.start_pose[:3], quat_multiply(turn, self.start_pose[3:7])])
-        return self.env.box.from_pose(pose)
+        turns = itertools.chain([0.0], offsets)
+        return self.first_reachable(
+            turned(self.start_pose, axis_angle_to_quat(z, self.angle() + d)) for d in turns
+        )
 
 
 class _LookAhead(Baseline):
     """Look ahead at K random candidate poses (drawn like ``random``'s) with the step's own move
-    (:meth:`NextBestViewEnv.look_ahead`) and take the one with the best ``score`` among those the
-    arm reaches with the object in view (the first candidate when none qualifies)."""
+    (:meth:`NextBestViewEnv.look_ahead`) and take the one with the best ``score`` among those that
+    bring a new view (reached, in view, not seen before); when none does, a reachable one; when
+    the arm reaches none of the K, it stays (``no_candidate``): a refused candidate is never
+    commanded."""
 
     def score(self, probs: np.ndarray) -> float:
         raise NotImplementedError
@@ -121,16 +195,20 @@ class _LookAhead(Baseline):
         env = self.env
         poses = env.scene.sample_poses(self.rng, self.candidates)
         actions = [env.box.from_pose(pose) for pose in poses]
-        best, best_score = actions[0], -np.inf
+        best, best_score, reachable = None, -np.inf, None
         for a in actions:
             seen = env.look_ahead(a)
-            if seen.probabilities is None or not seen.in_view:
+            if seen.reachable and reachable is None:
+                reachable = a
+            if seen.probabilities is None or not seen.new_view:
                 continue
             s = self.score(seen.probabilities)
             if s > best_score:
                 best, best_score = a, s
         self.scored = best_score  # the executed view's score (tests)
-        return best
+        if best is not None:
+            return best
+        return reachable if reachable is not None else self.stay()
 
 
 class Greedy(_LookAhead):
@@ -140,6 +218,17 @@ class Greedy(_LookAhead):
         return float(np.max(probs))
 
 
+class GreedyFused(_LookAhead):
+    """Scores a candidate by the fused belief it would give: the largest class probability of
+    the product of the episode's fused probabilities and the candidate view's (label-free)."""
+
+    name = "greedy_fused"
+
+    def score(self, probs: np.ndarray) -> float:
+        fused = self.env.fused_probabilities
+        return float(np.max(fuse_probabilities([fused, probs])))
+
+
 class Oracle(_LookAhead):
     name = "oracle"
 
@@ -147,6 +236,48 @@ class Oracle(_LookAhead):
         return float(confidence_difference(probs, self.env.true_class))
 
 
+class FixedTour(Baseline):
+    """A fixed sequence of view changes relative to the start pose (as MVSelect chooses a second
+    view), chosen on the validation starts and then applied unchanged, label-free.
+
+    ``tour`` holds, for each action t, the library's turns in the order of preference the
+    selection gave (:func:`nbv.policies.tour.choose_tour`); at test the first the arm reaches
+    (IK check, at most ``reach_tries``) and that this episode has not taken yet is commanded."""
+
+    name = "fixed_tour"
+
+    def __init__(self, env: Any, tour: dict[str, Any], **kwargs: Any) -> None:
+        super().__init__(env, **kwargs)
+        self.library = np.asarray(tour["library"], dtype=np.float64)
+        self.ranking = [list(map(int, r)) for r in tour["ranking"]]
+        self.taken: set[int] = set()
+
+    def reset(self, info: dict[str, Any]) -> None:
+        super().reset(info)
+        self.taken = set()
+
+    def next_action(self) -> np.ndarray:
+        ranking = self.ranking[min(self.t, len(self.ranking)) - 1]
+        for r in [r for r in ranking if r not in self.taken][: self.reach_tries]:
+            action = self.env.box.from_pose(turned(self.start_pose, self.library[r]))
+            if self.env.check_reachable(action):
+                self.taken.add(r)
+                return action
+        return self.stay()
+
+
+#: Every baseline by name; ``fixed_tour`` needs its tour (made in the evaluation stage).
 BASELINES: dict[str, type[Baseline]] = {
-    cls.name: cls for cls in (StartOnly, RandomViews, Sweep, Greedy, Oracle)
+    cls.name: cls
+    for cls in (
+        StartOnly,
+        RandomViews,
+        Sweep,
+        FixedTour,
+        RandomBlind,
+        SweepBlind,
+        Greedy,
+        GreedyFused,
+        Oracle,
+    )
 }

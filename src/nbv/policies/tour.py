@@ -1,0 +1,106 @@
+"""The fixed tour: the best fixed sequence of view changes relative to the start pose, chosen on
+the validation starts with the run's own classifier, then applied unchanged and label-free
+(:class:`nbv.policies.baselines.FixedTour`; the idea of MVSelect, CVPR 2024, for T views).
+
+The library is ``n`` rotations drawn uniformly (a named seed stream), each turning the start
+pose's orientation in the world frame about the object's origin (the position stays). Each turn
+is looked at once from each validation start (the step's own move, from the start pose's joints;
+no new view where the arm cannot reach it or the object leaves the image). The tour is then
+chosen greedily, action by action: the turn whose view, fused with the views chosen before it,
+gives the largest mean C_diff of the fused probabilities over the validation starts (the label
+is used here, on validation data only, as a classifier's training does). For each action the
+whole ranking is kept, so that at test an unreachable turn is replaced by the next-ranked one.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from nbv.classifier.metrics import confidence_difference, fuse_probabilities
+from nbv.geometry import random_quat_uniform
+from nbv.policies.baselines import turned
+from nbv.seeding import make_rng
+
+
+def tour_library(seed: int, n: int) -> np.ndarray:
+    """``n`` rotations (quaternions x, y, z, w) drawn uniformly, the same for a given seed."""
+    return random_quat_uniform(make_rng(seed, "fixed_tour"), n)
+
+
+def look_at_library(
+    env: Any, starts: dict[str, np.ndarray], library: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """(probabilities (S, 1 + L, C): the start view, then each turn of the library looked at
+    from that start, NaN where the turn brings no new view; true classes (S,))."""
+    views = np.full((len(starts["object"]), 1 + len(library), env.n_classes), np.nan)
+    for s, (obj, pose) in enumerate(zip(starts["object"], starts["pose"], strict=True)):
+        _, info = env.reset(options={"object": int(obj), "pose": pose})
+        views[s, 0] = info["probabilities"]
+        start = env.achieved_pose
+        for r, rotation in enumerate(library):
+            seen = env.look_ahead(env.box.from_pose(turned(start, rotation)))
+            if seen.probabilities is not None and seen.new_view:
+                views[s, 1 + r] = seen.probabilities
+    return views, np.asarray(starts["object"], dtype=np.int64)
+
+
+def _fused_cdiff(fused: np.ndarray, true: np.ndarray) -> float:
+    values = [float(confidence_difference(f, int(t))) for f, t in zip(fused, true, strict=True)]
+    return float(np.mean(values))
+
+
+def _fuse_where_seen(fused: np.ndarray, view: np.ndarray) -> np.ndarray:
+    """``fused`` (S, C) with ``view`` (S, C; NaN rows: no new view) fused in where it was seen."""
+    seen = ~np.isnan(view[:, 0])
+    out = fused.copy()
+    if seen.any():
+        out[seen] = fuse_probabilities([fused[seen], view[seen]])
+    return out
+
+
+def choose_tour(
+    views: np.ndarray, true: np.ndarray, steps: int
+) -> tuple[list[list[int]], list[float]]:
+    """The greedy choice over the looked-at views (S, 1 + L, C; index 0 the start view, NaN: no
+    new view there): for each of ``steps`` actions, the library's turns (0-based) ranked by the
+    mean fused C_diff over the starts that they give after the turns chosen before them, best
+    first (a turn chosen once is not ranked again; once all are chosen the last ranking
+    repeats), and the mean fused C_diff after each chosen turn."""
+    n_turns = views.shape[1] - 1
+    fused = views[:, 0].copy()
+    chosen: list[int] = []
+    ranking: list[list[int]] = []
+    levels: list[float] = []
+    for _ in range(steps):
+        left = [r for r in range(n_turns) if r not in chosen]
+        if not left:
+            ranking.append(list(ranking[-1]))
+            levels.append(levels[-1])
+            continue
+        scores = [_fused_cdiff(_fuse_where_seen(fused, views[:, 1 + r]), true) for r in left]
+        order = [left[i] for i in np.argsort(-np.asarray(scores), kind="stable")]
+        chosen.append(order[0])
+        fused = _fuse_where_seen(fused, views[:, 1 + order[0]])
+        ranking.append(order)
+        levels.append(max(scores))
+    return ranking, levels
+
+
+def make_tour(
+    env: Any, starts: dict[str, np.ndarray], steps: int, n_turns: int, seed: int
+) -> dict[str, Any]:
+    """The tour as JSON: its library of turns, the ranking for each action, the chosen turns
+    and the validation mean fused C_diff after each."""
+    library = tour_library(seed, n_turns)
+    views, true = look_at_library(env, starts, library)
+    ranking, levels = choose_tour(views, true, steps)
+    return {
+        "library": library.tolist(),
+        "ranking": ranking,
+        "tour": [r[0] for r in ranking],
+        "validation_fused_cdiff": levels,
+        "validation_start_fused_cdiff": _fused_cdiff(views[:, 0], true),
+        "validation_starts": int(len(true)),
+    }

@@ -1,0 +1,366 @@
+"""The evaluation protocol (issue 28): baselines that check reachability with the arm's IK, a
+new view that is a different view, a fixed tour chosen on validation, and starts that are
+disjoint between training, validation and evaluation. Hand-made poses and views throughout."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from nbv.classifier.metrics import confidence_difference, fuse_probabilities
+from nbv.config import load_config
+from nbv.env import NextBestViewEnv
+from nbv.evaluate.rollout import rollout
+from nbv.geometry import axis_angle_to_quat, quat_angle_deg
+from nbv.policies import BASELINES
+from nbv.policies.baselines import turned
+from nbv.policies.tour import choose_tour
+
+
+def _env(fake_classifier, *overrides: str) -> NextBestViewEnv:
+    return NextBestViewEnv(load_config("tiny", list(overrides)), classifier=fake_classifier)
+
+
+def _turn(pose: np.ndarray, degrees: float, axis=(0.0, 0.0, 1.0)) -> np.ndarray:
+    return turned(pose, axis_angle_to_quat(np.asarray(axis), np.radians(degrees)))
+
+
+def test_jitter_below_the_new_view_threshold_adds_nothing(fake_classifier):
+    env = _env(
+        fake_classifier,
+        "scene.mode=objects",
+        "env.reward=fused_gain",
+        "env.observation=deployable",
+        "env.fuse_probabilities=true",
+        "env.new_view_min_rotation_deg=30",
+        "env.new_view_min_position_m=0.1",
+    )
+    try:
+        env.reset(seed=0)
+        start = env.start_pose()
+        _, info = env.reset(options={"object": 1, "pose": start})
+        fused = info["fused_probabilities"].copy()
+        for pose in (
+            _turn(start, 3.0),  # a turn of 3 degrees
+            _turn(start, 29.0, (1.0, 0.0, 0.0)),  # just below the threshold
+            np.concatenate([start[:3] + [0.005, 0.0, 0.0], start[3:]]),  # a shift of 5 mm
+        ):
+            obs, reward, _, _, info = env.step(env.box.from_pose(pose))
+            assert info["in_view"] and info["reachable"]
+            assert not info["new_view"]
+            # nothing fused, nothing paid: the probabilities of the view are its own
+            np.testing.assert_array_equal(info["fused_probabilities"], fused)
+            np.testing.assert_array_equal(obs[7:], fused.astype(np.float32))
+            assert reward == 0.0 and info["reward_terms"]["fused_gain"] == 0.0
+        # a turn of 60 degrees is a new view: fused in, and paid by what it adds
+        before = confidence_difference(fused.astype(np.float64), 1)
+        _, reward, _, _, info = env.step(env.box.from_pose(_turn(start, 60.0)))
+        assert info["in_view"] and info["new_view"]
+        expected = fuse_probabilities([fused, info["probabilities"]])
+        np.testing.assert_allclose(info["fused_probabilities"], expected, atol=1e-6)
+        gain = confidence_difference(expected, 1) - before
+        assert reward == pytest.approx(10.0 * gain, abs=1e-5)
+        # the same 60 degrees again, off by 3: the same view
+        _, reward, _, _, info = env.step(env.box.from_pose(_turn(start, 63.0)))
+        assert not info["new_view"] and reward == 0.0
+    finally:
+        env.close()
+
+
+def test_the_earlier_new_view_rule_is_twice_the_ik_tolerances(fake_classifier):
+    env = _env(
+        fake_classifier,
+        "scene.mode=objects",
+        "env.new_view_min_rotation_deg=-1",
+        "env.new_view_min_position_m=-1",
+    )
+    try:
+        assert env.new_view_thresholds() == (1.0, 0.002)  # 2 x 0.5 deg, 2 x 1 mm
+        env.reset(seed=0)
+        start = env.start_pose()
+        env.reset(options={"object": 0, "pose": start})
+        _, _, _, _, info = env.step(env.box.from_pose(_turn(start, 3.0)))
+        assert info["new_view"]  # 3 degrees was a new view before
+    finally:
+        env.close()
+    with pytest.raises(Exception, match=r"env.new_view_min_rotation_deg: invalid value -0.5"):
+        load_config("tiny", ["env.new_view_min_rotation_deg=-0.5"])
+
+
+def test_check_reachable_is_the_steps_own_solve_without_a_render(fake_classifier):
+    overrides = ("scene.mode=robot",)
+    env, plain = _env(fake_classifier, *overrides), _env(fake_classifier, *overrides)
+    try:
+        rng = np.random.default_rng(4)
+        for e in (env, plain):
+            e.reset(seed=1)
+        seen = {True: 0, False: 0}
+        for _ in range(12):
+            action = rng.uniform(-1, 1, 7).astype(np.float32)
+            before = env.scene.state()
+            renders = env._renders
+            ok = env.check_reachable(action)
+            seen[ok] += 1
+            # the arm is back where it was, nothing rendered or classified
+            np.testing.assert_array_equal(env.scene.state().joints, before.joints)
+            assert env._renders == renders
+            _, _, _, _, info = env.step(action)
+            _, _, _, _, info_plain = plain.step(action)
+            assert info["reachable"] == ok == info_plain["reachable"]
+            # what the step executed is what a step without the check does, bit for bit
+            np.testing.assert_array_equal(info["achieved_pose"], info_plain["achieved_pose"])
+            np.testing.assert_array_equal(env.view_image, plain.view_image)
+        assert seen[True] and seen[False]
+        assert info["ik_checks"] == 12 and info_plain["ik_checks"] == 0
+    finally:
+        env.close()
+        plain.close()
+
+
+def test_ik_checked_baselines_refuse_nothing_and_blind_ones_do(fake_classifier):
+    env = _env(fake_classifier, "scene.mode=robot", "env.steps_per_episode=4")
+    try:
+        env.reset(seed=3)
+        objects, poses = [], []
+        for k in range(env.n_classes):
+            env.scene.set_object(k)
+            for _ in range(2):
+                objects.append(k)
+                poses.append(env.start_pose())
+        starts = {"object": np.array(objects), "pose": np.array(poses)}
+        refused = {}
+        for name in ("random", "sweep", "random_blind", "sweep_blind"):
+            rows = rollout(BASELINES[name](env, seed=0, steps=4), env, starts, 4, name)
+            taken = [r for r in rows if r["step"] > 0]
+            refused[name] = np.mean([not r["reachable"] for r in taken])
+            if name in ("random", "sweep"):
+                # each commanded pose was checked first: none refused
+                assert refused[name] == 0.0
+                assert all(r["ik_checks"] >= r["step"] for r in rows)
+        assert refused["random_blind"] > 0.2
+    finally:
+        env.close()
+
+
+def test_choose_tour_by_hand():
+    """Two starts of classes 0 and 1, three turns. Turn 0 shows class 0 well and class 1 badly,
+    turn 1 shows both fairly, turn 2 is never reachable (NaN)."""
+    nan = np.full(2, np.nan)
+    views = np.array(
+        [
+            [[0.5, 0.5], [0.9, 0.1], [0.6, 0.4], nan],  # start of class 0
+            [[0.5, 0.5], [0.8, 0.2], [0.3, 0.7], nan],  # start of class 1
+        ]
+    )
+    true = np.array([0, 1])
+    ranking, levels = choose_tour(views, true, steps=3)
+    # first action: turn 0 gives C_diff +0.8 and -0.6 (mean +0.1); turn 1 +0.2, +0.4 (+0.3);
+    # turn 2 leaves the start's 0, 0 (0)
+    assert ranking[0] == [1, 0, 2]
+    assert levels[0] == pytest.approx(0.3)
+    # second, after turn 1: turn 0 fuses to 0.931 of class 0 and 0.632 of class 0 (C_diff
+    # +0.862, -0.263: mean 0.2995)
+    f0 = fuse_probabilities([[0.6, 0.4], [0.9, 0.1]])
+    f1 = fuse_probabilities([[0.3, 0.7], [0.8, 0.2]])
+    expected = np.mean([confidence_difference(f0, 0), confidence_difference(f1, 1)])
+    assert expected < 0.3  # worse than turn 2, which adds nothing: 0.3
+    assert ranking[1] == [2, 0]
+    assert levels[1] == pytest.approx(0.3)
+    assert ranking[2] == [0] and levels[2] == pytest.approx(expected)
+
+
+def test_fixed_tour_applies_its_turns_and_replaces_an_unreachable_one(fake_classifier):
+    env = _env(fake_classifier, "scene.mode=objects", "env.steps_per_episode=3")
+    try:
+        env.reset(seed=0)
+        start = env.start_pose()
+        z = np.array([0.0, 0.0, 1.0])
+        library = [axis_angle_to_quat(z, np.radians(a)) for a in (90.0, 180.0, 270.0)]
+        tour = {"library": library, "ranking": [[2, 0, 1], [2, 1, 0], [0, 1, 2]]}
+        policy = BASELINES["fixed_tour"](env, tour=tour, steps=3)
+        starts = {"object": np.array([0]), "pose": start[None]}
+        rows = rollout(policy, env, starts, 3, "fixed_tour")
+        angles = [
+            float(quat_angle_deg(start[3:], np.array([r[c] for c in ("qx", "qy", "qz", "qw")])))
+            for r in rows[1:]
+        ]
+        # 270 first; then 270 is taken, so the next-ranked 180; then 90
+        assert angles == pytest.approx([90.0, 180.0, 90.0], abs=0.01)
+        # the first is 270 degrees about z: 90 the other way round; the third 90
+        q1 = np.array([rows[1][c] for c in ("qx", "qy", "qz", "qw")])
+        q3 = np.array([rows[3][c] for c in ("qx", "qy", "qz", "qw")])
+        assert float(quat_angle_deg(q1, q3)) == pytest.approx(180.0, abs=0.01)
+    finally:
+        env.close()
+    # robot mode: a turn the arm cannot reach is replaced by the next-ranked one it reaches
+    env = _env(fake_classifier, "scene.mode=robot")
+    try:
+        env.reset(seed=2)
+        start = env.achieved_pose
+        rng = np.random.default_rng(0)
+        turns = [axis_angle_to_quat(rng.normal(size=3), rng.uniform(0.5, 3.0)) for _ in range(40)]
+        ok = []
+        for q in turns:
+            ok.append(env.check_reachable(env.box.from_pose(turned(start, q))))
+        bad, good = ok.index(False), ok.index(True)
+        tour = {"library": turns, "ranking": [[bad, good]]}
+        policy = BASELINES["fixed_tour"](env, tour=tour, steps=1)
+        policy.reset({"achieved_pose": start})
+        action, _ = policy.predict(np.zeros(1))
+        np.testing.assert_allclose(action, env.box.from_pose(turned(start, turns[good])))
+        assert not policy.no_candidate
+    finally:
+        env.close()
+
+
+def test_evaluation_starts_are_disjoint_from_validation_and_training_starts(tmp_path):
+    from nbv.agent.sac import validation_starts
+    from nbv.env.factory import make_env_fn
+    from nbv.study import evaluation_starts_config
+
+    cfg = load_config("tiny", ["scene.mode=robot"])
+    n = 3
+    val = validation_starts(cfg, n, tmp_path / "val.npz")
+    test = validation_starts(evaluation_starts_config(cfg), n, tmp_path / "test.npz")
+
+    class Uniform:
+        def predict_proba(self, images):  # type: ignore[no-untyped-def]
+            return np.full((len(images), n), 1.0 / n)
+
+    env = make_env_fn(cfg, None, cfg.seed, classifier=Uniform, monitor=False)()
+    train = []
+    try:
+        for _ in range(10):
+            _, info = env.reset()
+            train.append(info["achieved_pose"])
+    finally:
+        env.close()
+    train = np.array(train)
+    assert len(test["pose"]) == n * cfg.eval.episodes_per_object
+    for other in (val["pose"], train):
+        gaps = np.linalg.norm(test["pose"][:, None, :3] - other[None, :, :3], axis=-1)
+        assert gaps.min() > 1e-3  # no evaluation start is a validation or training start
+    # the evaluation's starts are another draw of the same kind of poses, not a second copy
+    assert not np.allclose(val["pose"][:3], test["pose"][:3])
+
+
+def _summary(by_k: dict[str, list[tuple[float, float, float]]]) -> object:
+    from nbv.results import EvalSummary
+
+    def h(final: float, deployable: bool, curve: list[float]) -> dict:
+        return {
+            "deployable": deployable,
+            "accuracy_fused": final,
+            "accuracy_fused_vs_actions": curve,
+            "accuracy_fused_ci95": [final - 0.1, final + 0.1],
+            "accuracy_most_confident": final,
+            "new_views_per_episode": 3.0,
+            "refused_actions": 0.0,
+            "ik_checks_per_episode": 4.0,
+        }
+
+    return EvalSummary(
+        agent="agent5-deployable",
+        preset="tiny",
+        mode="robot",
+        classifier="robot_pre",
+        observation="deployable",
+        episodes_per_object=1,
+        steps=3,
+        greedy_candidates=2,
+        policies={
+            "agent": h(0.8, True, [0.5, 0.7, 0.75, 0.8]),
+            "random": h(0.6, True, [0.5, 0.55, 0.6, 0.6]),
+            "fixed_tour": h(0.7, True, [0.5, 0.65, 0.7, 0.7]),
+            "random_blind": h(0.4, True, [0.5, 0.4, 0.4, 0.4]),
+            "greedy_fused": h(0.9, False, [0.5, 0.8, 0.9, 0.9]),  # uses the simulator
+            "oracle": h(1.0, False, [0.5, 1.0, 1.0, 1.0]),
+        },
+        agent_minus_policy_fused={},
+        agent_minus_policy_fused_by_k={
+            p: [{"difference": d, "ci95": [lo, hi]} for d, lo, hi in v] for p, v in by_k.items()
+        },
+    )
+
+
+def test_the_headline_compares_the_agent_with_the_strongest_label_free_baseline():
+    from nbv.evaluate.report import headline, strongest_baseline
+
+    zero = (0.0, 0.0, 0.0)
+    s = _summary({"fixed_tour": [zero, (0.05, 0.01, 0.09), (0.05, -0.02, 0.12), (0.1, 0.02, 0.2)]})
+    # the highest fused accuracy after all actions among the deployable baselines: not the
+    # greedy look-ahead or the oracle, which score higher with the simulator (and the label)
+    assert strongest_baseline(s) == "fixed_tour"
+    lines = headline([s])
+    assert lines[0].startswith("## Headline: label-free agents against the strongest")
+    assert lines[2] == (
+        "agent5-deployable does not beat fixed_tour, the strongest label-free baseline, at every "
+        "k: it beats it after k = 1, 3; shows no detected difference after k = 2 actions "
+        "(paired 95 % intervals over the start poses)."
+    )
+    assert (
+        "| robot | agent5-deployable | fixed_tour | 1 | 70.0 | 65.0 | **+5.0 [+1.0, +9.0]** |"
+        in lines
+    )
+    assert (
+        "| robot | agent5-deployable | fixed_tour | 2 | 75.0 | 70.0 | +5.0 [-2.0, +12.0] |" in lines
+    )
+    # every label-free policy after all actions, and the fused greedy marked as using the
+    # simulator; the oracle is not among them
+    assert any(line.startswith("| robot | greedy_fused (uses the simulator) |") for line in lines)
+    assert not any(line.startswith("| robot | oracle") for line in lines)
+    behind = _summary(
+        {"fixed_tour": [zero, (-0.1, -0.2, -0.01), (-0.1, -0.2, -0.05), (0.0, -0.1, 0.1)]}
+    )
+    assert (
+        "is behind it after k = 1, 2; shows no detected difference after k = 3"
+        in headline([behind])[2]
+    )
+    ahead = _summary({"fixed_tour": [zero, *[(0.1, 0.05, 0.15)] * 3]})
+    assert headline([ahead])[2] == (
+        "agent5-deployable beats fixed_tour, the strongest label-free baseline, after k = 1, 2, "
+        "3 actions."
+    )
+
+
+def test_the_seed_table_names_the_strongest_label_free_baseline_over_the_runs(tmp_path):
+    from nbv.evaluate.report import seed_table
+    from nbv.io import atomic_write_json
+    from nbv.results import EvalSummary
+    from nbv.run import RunLayout
+
+    runs = []
+    for seed, (tour, rand) in enumerate(((0.7, 0.6), (0.6, 0.65), (0.75, 0.6))):
+        run = tmp_path / f"s{seed}"
+        files = RunLayout(run).evaluation("a5")
+        curves = {"agent": 0.8, "fixed_tour": tour, "random": rand, "greedy": 0.95}
+        for policy, final in curves.items():
+            atomic_write_json(
+                files.metrics(policy),
+                {
+                    "accuracy_vs_actions": {"fused": [0.5, final]},
+                    "deployable": policy != "greedy",
+                },
+            )
+        EvalSummary(
+            agent="a5",
+            preset="tiny",
+            mode="robot",
+            classifier="robot_pre",
+            observation="deployable",
+            episodes_per_object=1,
+            steps=1,
+            greedy_candidates=2,
+            policies={p: {} for p in curves},
+            agent_minus_policy_fused={},
+        ).to_json(files.summary)
+        runs.append(run)
+    lines = seed_table(runs)
+    # fixed_tour: mean 0.683 over the runs, random 0.617; greedy is higher but not label-free
+    assert lines[0].startswith("The agent minus the strongest label-free baseline")
+    rows = [line for line in lines[: lines.index("", 4)] if line.startswith("| a5 |")]
+    assert rows == [
+        next(
+            line for line in lines if line.startswith("| a5 | fixed_tour | 3 | +10.0, +20.0, +5.0")
+        )
+    ]
