@@ -432,3 +432,42 @@ def test_the_same_step_is_committed_once(tmp_path: Path):
     model.num_timesteps = 90
     write_checkpoint(tmp_path, model, [], 3.0, True)
     assert [p.name for p in (tmp_path / "checkpoints").iterdir()] == ["step_000000090"]
+
+
+def test_a_classifier_checkpoint_with_changed_bytes_is_refused(
+    tiny_run: Path, tmp_path: Path, capsys
+):
+    """64 random bytes inside best.pt: torch still loads it (weights up to 1e31), so it is
+    checked against the SHA-256 written beside it (best.pt.sha256) before it is used, by every
+    reader (the env, `nbv classifier evaluate`); the advice, followed, restores it."""
+    import hashlib
+
+    import torch
+
+    from nbv.classifier import Predictor
+    from nbv.classifier.checkpoint import hash_record
+
+    run = tmp_path / "run"
+    for sub in ("images", "classifiers"):
+        shutil.copytree(tiny_run / sub, run / sub)
+    shutil.copy(tiny_run / "config.yaml", run / "config.yaml")
+    best = run / "classifiers" / "objects" / "best.pt"
+    good = best.read_bytes()
+    record = hash_record(best).read_text()
+    assert record == f"{hashlib.sha256(good).hexdigest()}  best.pt\n"  # sha256sum's format
+    damaged = bytearray(good)
+    at = len(good) // 2
+    damaged[at : at + 64] = np.random.default_rng(0).integers(0, 256, 64, dtype=np.uint8).tobytes()
+    best.write_bytes(bytes(damaged))
+    torch.load(best, weights_only=True)  # what made it dangerous: it loads
+    with pytest.raises(DataError, match=r"best\.pt.*does not match the SHA-256.*damaged"):
+        Predictor.from_checkpoint(best)
+    assert main(["classifier", "evaluate", "--run", str(run)]) == 2
+    err = capsys.readouterr().err
+    assert "does not match the SHA-256" in err and len(err.strip().splitlines()) == 1
+    best.unlink()  # the advice: delete it and rerun `nbv classifier train`
+    assert main(["classifier", "train", "--model", "objects", "--run", str(run)]) == 0
+    assert best.read_bytes() == good and hash_record(best).read_text() == record
+    # a checkpoint written before the records existed is read as before
+    hash_record(best).unlink()
+    Predictor.from_checkpoint(best)

@@ -43,11 +43,41 @@ RESUME_KEYS = (
 )
 
 
+def hash_record(path: Path | str) -> Path:
+    """``<checkpoint>.sha256``, written by :func:`save` beside the file: its SHA-256 in the
+    format of ``sha256sum`` (so ``sha256sum -c best.pt.sha256`` checks it too)."""
+    path = Path(path)
+    return path.with_name(path.name + ".sha256")
+
+
+def _verify(path: Path) -> None:
+    """A checkpoint whose bytes differ from the SHA-256 recorded when it was written is refused
+    (weights with a few bytes changed still load, and would be used silently). A checkpoint
+    without a record (written by an nbv before it) is read as before."""
+    import hashlib
+
+    record = hash_record(path)
+    if not record.exists():
+        return
+    try:
+        recorded = record.read_text(encoding="ascii").split()[0]
+    except (OSError, UnicodeDecodeError, IndexError):
+        recorded = ""
+    if hashlib.sha256(path.read_bytes()).hexdigest() != recorded:
+        raise DataError(
+            f"classifier checkpoint {str(path)!r} does not match the SHA-256 recorded when it "
+            f"was written ({record.name}): it is damaged; delete it and rerun `nbv classifier "
+            "train` (or `nbv reproduce`) on the run: it is restored from last.pt, or trained again"
+        )
+
+
 def load_checkpoint(path: Path | str, map_location: str | torch.device = "cpu") -> dict[str, Any]:
-    """Read one of our checkpoints; any damage becomes a one-line :class:`DataError`."""
+    """Read one of our checkpoints; any damage becomes a one-line :class:`DataError` (checked
+    against its :func:`hash_record` first, then by loading)."""
     path = Path(path)
     if not path.is_file():
         raise DataError(f"classifier checkpoint {str(path)!r} does not exist")
+    _verify(path)
     try:
         data = torch.load(path, map_location=map_location, weights_only=True)
     except (
@@ -108,11 +138,21 @@ def model_payload(
 
 
 def save(path: Path, payload: dict[str, Any]) -> None:
-    """Atomically. Through a file object: torch.save names the zip archive inside after a path it
-    is given, which here would be the random temporary name, so equal payloads made different
-    files (and their hashes, stored in metrics.json, differed between identical runs)."""
+    """Atomically, with its SHA-256 in :func:`hash_record`. Through a file object: torch.save
+    names the zip archive inside after a path it is given, which here would be the random
+    temporary name, so equal payloads made different files (and their hashes, stored in
+    metrics.json, differed between identical runs). A crash between the two writes leaves a
+    record that does not match: the checkpoint is then refused and made again, never used."""
+    import hashlib
+    import io
+
+    buffer = io.BytesIO()
+    torch.save(payload, buffer)
+    data = buffer.getvalue()
     with atomic_open(path) as fh:
-        torch.save(payload, fh)
+        fh.write(data)
+    with atomic_open(hash_record(path)) as fh:
+        fh.write(f"{hashlib.sha256(data).hexdigest()}  {path.name}\n".encode("ascii"))
 
 
 def check_resumable(
