@@ -187,9 +187,59 @@ def test_a_damaged_stored_config_is_one_line_not_the_paper_defaults(tmp_path: Pa
     (run / "config.yaml").write_text(cut)
     with pytest.raises(ConfigError, match=r"damaged or incomplete \(no 'agent'"):
         open_run(run)
-    (run / "config.yaml").write_text("")
-    with pytest.raises(ConfigError, match="damaged or incomplete"):
+    (run / "config.yaml").write_text("")  # emptied: named so, not "no 'config'"
+    with pytest.raises(ConfigError, match=r"config.yaml: damaged \(empty\); restore it") as err:
         open_run(run)
+    assert "'config'" not in str(err.value)
+    (run / "config.yaml").write_bytes(bytes(range(256)) * 4)  # random bytes: with the advice
+    with pytest.raises(ConfigError, match=r"damaged, not text; restore it \(`nbv config show"):
+        open_run(run)
+    (run / "config.yaml").write_text("seed: [1\n")
+    with pytest.raises(ConfigError, match=r"damaged, not valid YAML \(line 2, column 1: ") as err:
+        open_run(run)
+    assert "\n" not in str(err.value)
+    # the advice, followed: `nbv config show` writes the stored config again
+    import contextlib
+    import io
+
+    from nbv.cli import main
+
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        assert main(["config", "show", "--config", "tiny"]) == 0
+    (run / "config.yaml").write_text(out.getvalue())
+    assert open_run(run)[1] == load_config("tiny")
+
+
+def test_a_malformed_yaml_file_is_one_line(tmp_path: Path):
+    f = tmp_path / "bad.yaml"
+    f.write_text("extends: tiny\nclassifier:\n  epochs: [3\n  width: 0.5\n")
+    with pytest.raises(ConfigError) as err:
+        load_config(str(f))
+    message = str(err.value)
+    assert "\n" not in message and message.startswith(f"config file {str(f)!r}: not valid YAML")
+    assert "line 4, column 8: expected ',' or ']'" in message
+
+
+def test_long_stream_names_that_share_16_bytes_are_two_streams():
+    from nbv.seeding import make_rng
+
+    a = make_rng(0, "validation_starts_robot").integers(2**62)
+    b = make_rng(0, "validation_starts_objects").integers(2**62)
+    assert a != b
+    # a name of up to 16 bytes keeps its stream (every name in use is that short)
+    from nbv.seeding import _word
+
+    assert _word("validation") == int.from_bytes(b"validation".ljust(16, b"\0"), "little") % 2**63
+
+
+def test_an_agent_name_with_another_suffix_names_the_agent(tmp_path: Path):
+    from nbv.study import agent_config
+
+    cfg = load_config("tiny")
+    with pytest.raises(ConfigError, match=r"--agent: invalid value 'agent4-\.\./\.\./x'"):
+        agent_config(cfg, "agent4-../../x")
+    assert agent_config(cfg, "agent4-deployable")[0] == "agent4-deployable"
 
 
 def test_a_config_stored_before_a_key_was_added_is_complete(tmp_path: Path):

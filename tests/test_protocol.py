@@ -83,8 +83,13 @@ def test_the_earlier_new_view_rule_is_twice_the_ik_tolerances(fake_classifier):
         assert info["new_view"]  # 3 degrees was a new view before
     finally:
         env.close()
-    with pytest.raises(Exception, match=r"env.new_view_min_rotation_deg: invalid value -0.5"):
-        load_config("tiny", ["env.new_view_min_rotation_deg=-0.5"])
+    for bad, match in (
+        ("env.new_view_min_rotation_deg=-0.5", r"new_view_min_rotation_deg: invalid value -0.5"),
+        ("env.new_view_min_position_m=0", r"new_view_min_position_m: invalid value 0"),
+        ("env.new_view_min_rotation_deg=-1", r"must be given to both or neither"),
+    ):
+        with pytest.raises(Exception, match=match):
+            load_config("tiny", [bad])
 
 
 def test_check_reachable_is_the_steps_own_solve_without_a_render(fake_classifier):
@@ -115,6 +120,50 @@ def test_check_reachable_is_the_steps_own_solve_without_a_render(fake_classifier
     finally:
         env.close()
         plain.close()
+
+
+def test_a_step_after_a_check_solves_only_what_was_not_checked(fake_classifier, monkeypatch):
+    env = _env(fake_classifier, "scene.mode=robot")
+    try:
+        env.reset(seed=1)
+        solves = []
+        move = env._move
+        monkeypatch.setattr(env, "_move", lambda pose: solves.append(1) or move(pose))
+        rng = np.random.default_rng(5)
+        action = next(
+            a
+            for a in (rng.uniform(-1, 1, 7).astype(np.float32) for _ in range(50))
+            if env.check_reachable(a)
+        )
+        n = len(solves)
+        assert env.check_reachable(action) and len(solves) == n  # asked again: remembered
+        env.step(action)
+        assert len(solves) == n  # the checked solution is executed, not solved again
+        other = rng.uniform(-1, 1, 7).astype(np.float32)
+        env.check_reachable(action)
+        env.step(other)  # another action than the one checked: solved
+        assert len(solves) == n + 2
+        # a check, then a look-ahead of the same action, then the step: the preview wins
+        target = next(
+            a
+            for a in (rng.uniform(-1, 1, 7).astype(np.float32) for _ in range(50))
+            if env.check_reachable(a)
+        )
+        seen = env.look_ahead(target)
+        renders = env._renders
+        _, _, _, _, info = env.step(target)
+        assert env._renders == renders
+        np.testing.assert_allclose(info["probabilities"], seen.probabilities, atol=1e-6)
+    finally:
+        env.close()
+    # unreachable: closest moves every step, so nothing is refused and every check says yes
+    env = _env(fake_classifier, "scene.mode=robot", "env.unreachable=closest")
+    try:
+        env.reset(seed=1)
+        rng = np.random.default_rng(6)
+        assert all(env.check_reachable(rng.uniform(-1, 1, 7)) for _ in range(8))
+    finally:
+        env.close()
 
 
 def test_ik_checked_baselines_refuse_nothing_and_blind_ones_do(fake_classifier):
@@ -167,6 +216,25 @@ def test_choose_tour_by_hand():
     assert ranking[1] == [2, 0]
     assert levels[1] == pytest.approx(0.3)
     assert ranking[2] == [0] and levels[2] == pytest.approx(expected)
+
+
+def test_choose_tour_passes_over_a_turn_too_close_to_a_chosen_one():
+    """Turns 0 and 1 are 10 degrees apart: after turn 0, turn 1 would not be a new view at test,
+    so it adds nothing, though fusing its (near-identical) view again would look good."""
+    from nbv.policies.tour import too_close
+
+    z = np.array([0.0, 0.0, 1.0])
+    library = np.array([axis_angle_to_quat(z, np.radians(a)) for a in (90.0, 100.0, 200.0)])
+    close = too_close(library, 15.0)
+    assert close.tolist() == [[True, True, False], [True, True, False], [False, False, True]]
+    views = np.array([[[0.5, 0.5], [0.8, 0.2], [0.8, 0.2], [0.6, 0.4]]])  # one start, class 0
+    true = np.array([0])
+    ranking, levels = choose_tour(views, true, steps=2)
+    assert ranking[1][0] == 1  # without the rule: the copy of turn 0 again (0.94 fused)
+    ranking, levels = choose_tour(views, true, steps=2, close=close)
+    assert ranking[0][0] == 0 and ranking[1] == [2, 1]
+    f = fuse_probabilities([[0.8, 0.2], [0.6, 0.4]])
+    assert levels[1] == pytest.approx(confidence_difference(f, 0))
 
 
 def test_fixed_tour_applies_its_turns_and_replaces_an_unreachable_one(fake_classifier):
@@ -357,10 +425,59 @@ def test_the_seed_table_names_the_strongest_label_free_baseline_over_the_runs(tm
         runs.append(run)
     lines = seed_table(runs)
     # fixed_tour: mean 0.683 over the runs, random 0.617; greedy is higher but not label-free
-    assert lines[0].startswith("The agent minus the strongest label-free baseline")
-    rows = [line for line in lines[: lines.index("", 4)] if line.startswith("| a5 |")]
-    assert rows == [
-        next(
-            line for line in lines if line.startswith("| a5 | fixed_tour | 3 | +10.0, +20.0, +5.0")
+    assert lines[0].startswith("Each deployable agent minus its strongest label-free baseline")
+    table = lines[: lines.index("", 4)]
+    rows = [line for line in table if line.startswith("| a5 |")]
+    # +10, +20, +5 points: mean +11.7, the t-interval over 3 runs reaches below zero
+    assert rows == ["| a5 | fixed_tour | 3 | +10.0, +20.0, +5.0: +11.7 [-7.3, +30.6] |"]
+
+
+def test_an_evaluation_of_the_blind_protocol_is_read_with_the_blind_names(tmp_path):
+    """A summary written before issue 28 (no ``protocol``): its random and sweep commanded poses
+    blind, so they are read as random_blind and sweep_blind (their folders keep the old names),
+    and never called IK-checked or mixed with the checked ones over seeds."""
+    import json
+
+    from nbv.evaluate.report import headline, seed_table, strongest_baseline
+    from nbv.results import EvalSummary
+    from nbv.run import RunLayout
+
+    run = tmp_path / "old"
+    files = RunLayout(run).evaluation("a5")
+    old = {"agent": 0.8, "random": 0.6, "sweep": 0.7}
+    for policy, final in old.items():
+        files.metrics(policy).parent.mkdir(parents=True)
+        files.metrics(policy).write_text(
+            json.dumps({"accuracy_vs_actions": {"fused": [0.5, final]}, "deployable": True})
         )
-    ]
+    h = {"deployable": True, "accuracy_most_confident": 0.5, "new_views_per_episode": 2.0}
+    files.summary.write_text(
+        json.dumps(
+            {
+                "agent": "a5",
+                "preset": "tiny",
+                "mode": "robot",
+                "classifier": "robot_pre",
+                "observation": "deployable",
+                "episodes_per_object": 1,
+                "steps": 1,
+                "greedy_candidates": 2,
+                "policies": {
+                    p: {**h, "accuracy_fused": v, "refused_actions": 0.5} for p, v in old.items()
+                },
+                "agent_minus_policy_fused": {
+                    "random": {"difference": 0.2, "ci95": [0.1, 0.3]},
+                    "sweep": {"difference": 0.1, "ci95": [-0.1, 0.3]},
+                },
+            }
+        )
+    )
+    s = EvalSummary.load(files.summary)
+    assert s.protocol == 1
+    assert list(s.policies) == ["agent", "random_blind", "sweep_blind"]
+    assert list(s.agent_minus_policy_fused) == ["random_blind", "sweep_blind"]
+    assert strongest_baseline(s) == "sweep_blind"
+    assert any("| robot | random_blind |" in line for line in headline([s]))
+    lines = seed_table([run])
+    assert "| a5 | sweep_blind | 1 | +10.0 |" in lines  # read from the folder eval/a5/sweep
+    assert not any("| random |" in line or "| sweep |" in line for line in lines)

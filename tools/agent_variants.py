@@ -15,6 +15,12 @@ on the same starts.
   OMP_NUM_THREADS=1 .venv/bin/python tools/agent_variants.py --source runs/standard \\
       --root runs/variants --steps 20000
 
+Since issue 28 ``random`` and ``sweep`` check each pose with the arm's IK before commanding it
+(the blind ones, which the tables of issue 15 were made with, are ``random_blind`` and
+``sweep_blind``), and a new view is 15 degrees or 0.2 m from every fused view: a root made
+before compares with the blind ones, a new root with the checked ones (the env's
+``new_view_min_*`` keys in each variant's config.yaml say which).
+
 Resumable: a variant whose training or evaluation is done is not redone (the stages resume).
 Writes results.json and results.md under --root.
 """

@@ -3,7 +3,8 @@ measurement behind ``env.new_view_min_rotation_deg`` and ``env.new_view_min_posi
 
 From random start poses of the run's evaluation kind (each object, ``--starts`` each, robot
 mode unless --mode says otherwise) it looks at the start pose turned by each angle of
---angles about a random axis (and shifted by each distance of --shifts in a random direction)
+--angles about a random axis (and shifted by each distance of --shifts along the action box's depth, x, the only side
+long enough; a shift that would leave the box is skipped, not clipped)
 with the env's own look-ahead (views the arm cannot reach or that leave the image are
 skipped), and compares the classifier's log-probabilities there with the start view's:
 their Pearson correlation over the classes, the mean over pairs. The floor is the same number
@@ -81,11 +82,20 @@ def main(argv: list[str] | None = None) -> int:
                         seen = env.look_ahead(env.box.from_pose(turned(start, q)))
                         if seen.probabilities is not None and seen.in_view:
                             turns[a].append(_corr(base, seen.probabilities))
-                    direction = rng.normal(size=3)
-                    direction /= np.linalg.norm(direction)
+                    # shifts along the box's depth (x: 0.4 m; y and z span 0.1 m only), the
+                    # side that keeps the whole shift inside the box; none: skipped, never
+                    # clipped (a clipped shift is a shorter one)
+                    sign = rng.choice([-1.0, 1.0])
                     for d in args.shifts:
-                        pose2 = start.copy()
-                        pose2[:3] = np.clip(start[:3] + d * direction, env.box.lo, env.box.hi)
+                        pose2 = None
+                        for s in (sign, -sign):
+                            p = start.copy()
+                            p[0] += s * d
+                            if env.box.lo[0] <= p[0] <= env.box.hi[0]:
+                                pose2 = p
+                                break
+                        if pose2 is None:
+                            continue
                         seen = env.look_ahead(env.box.from_pose(pose2))
                         if seen.probabilities is not None and seen.in_view:
                             shifts[d].append(_corr(base, seen.probabilities))

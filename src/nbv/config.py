@@ -644,6 +644,15 @@ def _unique_mapping(loader: yaml.SafeLoader, node: yaml.MappingNode) -> dict[Any
 _UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _unique_mapping)
 
 
+def yaml_error(exc: Exception) -> str:
+    """A YAML parser's error in one line: where, and what (PyYAML's own text is 4-6 lines with
+    a snippet of the file)."""
+    mark = getattr(exc, "problem_mark", None)
+    problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
+    where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark is not None else ""
+    return f"{where}{problem}"
+
+
 def load_yaml(text: str) -> Any:
     """Parse YAML as ``yaml.safe_load`` does, but a key given twice in a mapping is an error."""
     return yaml.load(text, Loader=_UniqueKeyLoader)  # a SafeLoader: no arbitrary objects
@@ -657,7 +666,9 @@ def _read_yaml(path: Path) -> dict[str, Any]:
     try:
         data = load_yaml(text)
     except yaml.YAMLError as exc:
-        raise ConfigError(f"config file {str(path)!r}: not valid YAML ({exc})") from None
+        raise ConfigError(
+            f"config file {str(path)!r}: not valid YAML ({yaml_error(exc)})"
+        ) from None
     if data is None:  # an empty file is a mistake, not "the paper's defaults"
         raise ConfigError(
             f"config file {str(path)!r}: is empty (write at least `name: ...`, or `extends: paper`)"
@@ -798,11 +809,16 @@ def validate(cfg: ExperimentConfig) -> None:
             )
     for key in ("new_view_min_rotation_deg", "new_view_min_position_m"):
         value = getattr(cfg.env, key)
-        if value < 0 and value != -1:
+        if value <= 0 and value != -1:  # 0 would make every view new, the same pose too
             raise ConfigError(
-                f"env.{key}: invalid value {value!r} (allowed: >= 0, or -1 for twice the arm's "
+                f"env.{key}: invalid value {value!r} (allowed: > 0, or -1 for twice the arm's "
                 "IK tolerances)"
             )
+    if (cfg.env.new_view_min_rotation_deg == -1) != (cfg.env.new_view_min_position_m == -1):
+        raise ConfigError(
+            "env.new_view_min_rotation_deg / env.new_view_min_position_m: -1 (the rule before "
+            "them) must be given to both or neither"
+        )
     if cfg.agent.device not in ("auto", "cpu", "cuda"):
         raise ConfigError(
             f"agent.device: invalid value {cfg.agent.device!r} (allowed: auto | cpu | cuda)"

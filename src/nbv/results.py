@@ -22,6 +22,18 @@ from nbv.paper import MODEL_LABELS
 #: ``cdiff`` on 2026-12-18, the spelling of the config values, the env's info and training.json.
 RENAMED = {"c_diff": "cdiff"}
 
+#: Policies of an evaluation made before issue 28's protocol, by their names now (their folders
+#: under eval/<agent>/ keep the old names): ``random`` and ``sweep`` commanded poses blind.
+PROTOCOL_1 = {"random": "random_blind", "sweep": "sweep_blind"}
+
+
+def policy_folder(protocol: int, policy: str) -> str:
+    """The folder under eval/<agent>/ of ``policy`` as an evaluation of ``protocol`` names it
+    now: one of protocol 1 keeps its blind baselines under their old names."""
+    if protocol < 2:
+        return {v: k for k, v in PROTOCOL_1.items()}.get(policy, policy)
+    return policy
+
 
 def renamed(obj: Any) -> Any:
     """``obj`` (JSON data, or the column names of a CSV as a dict) with the keys of
@@ -144,7 +156,13 @@ class EvalSummary(JsonRecord):
 
     @classmethod
     def upgrade(cls, data: Any) -> Any:
-        return renamed(data)
+        data = renamed(data)
+        if isinstance(data, dict) and "protocol" not in data:
+            # written before issue 28's protocol: its random and sweep were the blind ones
+            for key in ("policies", "agent_minus_policy_fused"):
+                if isinstance(data.get(key), dict):
+                    data[key] = {PROTOCOL_1.get(p, p): v for p, v in data[key].items()}
+        return data
 
     agent: str
     preset: str
@@ -162,3 +180,7 @@ class EvalSummary(JsonRecord):
     #: the label-free baseline (deployable, not the agent) with the highest fused accuracy
     #: after all actions: the one the headline compares the agent with first
     strongest_baseline: str = ""
+    #: the evaluation protocol (2: issue 28's, IK-checked baselines, new views by
+    #: env.new_view_min_*; 1, summaries without the key: blind random and sweep, renamed to
+    #: random_blind and sweep_blind when read)
+    protocol: int = 1

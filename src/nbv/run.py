@@ -27,6 +27,7 @@ from nbv.config import (
     validate,
     with_added_keys,
     with_overrides,
+    yaml_error,
 )
 from nbv.errors import ConfigError
 
@@ -49,17 +50,29 @@ def open_run(
     stored = RunLayout(run).config
     overrides = list(overrides)
     if stored.exists():
+        # what to do with a damaged stored config: nbv wrote it from a preset and overrides,
+        # and `nbv config show` writes the same file again
+        advice = (
+            f"restore it (`nbv config show --config PRESET [--set KEY=VALUE ...] > {stored}` "
+            "with the preset and overrides the run was made with), or start a new --run folder"
+        )
         try:
             data = load_yaml(stored.read_text())
         except yaml.YAMLError as exc:
-            raise ConfigError(f"{stored}: not valid YAML ({exc})") from None
-        except (OSError, UnicodeDecodeError) as exc:
-            raise ConfigError(f"{stored}: cannot be read ({exc})") from None
+            raise ConfigError(
+                f"{stored}: damaged, not valid YAML ({yaml_error(exc)}); {advice}"
+            ) from None
+        except UnicodeDecodeError:
+            raise ConfigError(f"{stored}: damaged, not text; {advice}") from None
+        except OSError as exc:
+            raise ConfigError(f"{stored}: cannot be read ({exc.strerror})") from None
+        if not isinstance(data, dict):
+            what = "empty" if data is None else "not the mapping nbv writes"
+            raise ConfigError(f"{stored}: damaged ({what}); {advice}")
         lost = missing_key(ExperimentConfig, data)
         if lost:
             raise ConfigError(
-                f"{stored}: damaged or incomplete (no {lost!r}; nbv writes every key); "
-                "restore it, or start a new --run folder"
+                f"{stored}: damaged or incomplete (no {lost!r}; nbv writes every key); {advice}"
             )
         cfg = from_dict(ExperimentConfig, with_added_keys(data))
         validate(cfg)

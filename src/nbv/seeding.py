@@ -15,5 +15,12 @@ def make_rng(seed: int, *stream: int | str) -> np.random.Generator:
 def _word(s: int | str) -> int:
     if isinstance(s, int):
         return s
-    # stable across processes (unlike hash())
-    return int.from_bytes(s.encode()[:16].ljust(16, b"\0"), "little") % 2**63
+    # stable across processes (unlike hash()); a name of up to 16 bytes is its bytes (the
+    # streams of every name in use), a longer one its SHA-256, so two long names that share
+    # their first 16 bytes are two streams, not one
+    data = s.encode()
+    if len(data) > 16:
+        import hashlib
+
+        data = hashlib.sha256(data).digest()[:16]
+    return int.from_bytes(data.ljust(16, b"\0"), "little") % 2**63

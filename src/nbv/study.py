@@ -14,7 +14,7 @@ from typing import Any, Literal
 import numpy as np
 
 from nbv import paper
-from nbv.config import ExperimentConfig, agent_folder_name, with_overrides
+from nbv.config import OBSERVATIONS, ExperimentConfig, agent_folder_name, with_overrides
 from nbv.errors import ConfigError, DataError
 from nbv.io import atomic_write_csv, atomic_write_json, atomic_write_text
 from nbv.paper import MODEL_LABELS
@@ -29,6 +29,11 @@ from nbv.results import (
 from nbv.run import RunLayout
 
 MODEL_TRAIN_SET = {"objects": "objects", "robot": "robot", "robot_pre": "robot"}
+
+#: The evaluation protocol (stored with every policy's metrics and the summary; metrics of
+#: another are redone): 2 = issue 28's (IK-checked label-free baselines, look-ahead that never
+#: commands a refused candidate, new views by env.new_view_min_*).
+PROTOCOL = 2
 
 
 def log(msg: str) -> None:
@@ -196,6 +201,11 @@ def agent_config(
 
     base, _, suffix = agent.partition("-")
     check_agent_name(base)
+    if suffix and suffix not in OBSERVATIONS:
+        raise ConfigError(
+            f"--agent: invalid value {agent!r} (allowed: agent1..agent5, optionally with "
+            f"-{', -'.join(OBSERVATIONS)})"
+        )
     observation = observation or suffix or None
     acfg = overlay(cfg, base)
     name = agent_folder_name(base, observation or "", acfg.env.observation)
@@ -279,9 +289,8 @@ def evaluate_agent(cfg: ExperimentConfig, run: Path, agent: str) -> EvalSummary:
         results: dict[str, Any] = {}
         tour = None
         for policy_name in e.policies:
-            # protocol 2: IK-checked baselines, look-ahead that never commands a refused
-            # candidate, new views by env.new_view_min_*; metrics of protocol 1 are redone
-            inputs: dict[str, Any] = {"classifier_sha256": classifier_hash, "protocol": 2}
+            # metrics of another protocol (results.EvalSummary.protocol) are redone
+            inputs: dict[str, Any] = {"classifier_sha256": classifier_hash, "protocol": PROTOCOL}
             if policy_name == "agent":
                 inputs["agent_sha256"] = file_sha256(best)
             if files.metrics(policy_name).exists():
@@ -289,7 +298,10 @@ def evaluate_agent(cfg: ExperimentConfig, run: Path, agent: str) -> EvalSummary:
                 if done.get("inputs") == inputs:
                     results[policy_name] = done
                     continue
-                log(f"[eval {name}/{policy_name}] the checkpoints changed since: evaluating again")
+                log(
+                    f"[eval {name}/{policy_name}] the checkpoints or the evaluation protocol "
+                    "changed since: evaluating again"
+                )
             if policy_name == "agent":
                 from stable_baselines3 import SAC
 
@@ -396,6 +408,7 @@ def evaluate_agent(cfg: ExperimentConfig, run: Path, agent: str) -> EvalSummary:
         agent_minus_policy_fused=paired,
         agent_minus_policy_fused_by_k=paired_by_k,
         strongest_baseline=strongest,
+        protocol=PROTOCOL,
     )
     summary.to_json(files.summary)
     _log_evaluation(layout, name, summary)
@@ -415,7 +428,15 @@ def _fixed_tour(
 
     files = RunLayout(run).evaluation(name)
     path = files.dir / "fixed_tour" / "tour.json"
-    inputs = {"classifier_sha256": classifier_hash, "protocol": 2}
+    e = acfg.eval
+    inputs = {
+        "classifier_sha256": classifier_hash,
+        "protocol": PROTOCOL,
+        "steps": e.steps,
+        "tour_candidates": e.tour_candidates,
+        "seed": acfg.seed,
+        "new_view_min_rotation_deg": env.new_view_thresholds()[0],
+    }
     if path.exists():
         stored = read_json(path, "fixed tour")
         if isinstance(stored, dict) and stored.get("inputs") == inputs:

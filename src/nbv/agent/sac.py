@@ -150,7 +150,9 @@ def hparams(cfg: ExperimentConfig) -> dict[str, Any]:
 def _validate_random_views(
     cfg: ExperimentConfig, run: Path, starts: dict[str, np.ndarray], files: AgentFiles
 ) -> None:
-    """The validation of random views (``random``, seeded from the config) on the agent's
+    """The validation of blind random views (``random_blind``, as before the IK-checked
+    ``random`` existed, so agents trained before and after draw the same line; seeded from the
+    config) on the agent's
     validation starts, in an env of its own so the agent's validation is untouched: the level a
     learned policy has to rise above, drawn on the validation curves."""
     from nbv.env import NextBestViewEnv
@@ -158,7 +160,7 @@ def _validate_random_views(
 
     env = NextBestViewEnv(cfg, run=run, threads=1)
     try:
-        policy = BASELINES["random"](env, seed=cfg.seed + 104729)
+        policy = BASELINES["random_blind"](env, seed=cfg.seed + 104729)
         row = run_validation(policy, env, starts, cfg.agent.val_steps)
     finally:
         env.close()

@@ -305,7 +305,7 @@ class NextBestViewEnv(gym.Env):
             raise RuntimeError("look_ahead() needs reset() first and no step half done")
         a, _ = self._check_action(action)
         before = self.scene.state()
-        self._ik_checks += 1
+        self._ik_checks += self.scene.arm is not None  # an IK solve (objects mode: none)
         try:
             result = self._move(self.action_to_pose(a))
             view, probs = None, None
@@ -333,7 +333,9 @@ class NextBestViewEnv(gym.Env):
         the current joints, ``env.step_ik_restarts``), then the arm is put back. No render, no
         classifier, no label: what a real arm's controller checks before it moves. A ``step``
         with the same action right after executes that solution (no second solve). Counted in
-        ``info["ik_checks"]``. In objects mode every pose is reachable (nothing is counted)."""
+        ``info["ik_checks"]``. In objects mode every pose is reachable (nothing is counted);
+        with ``env.unreachable: closest`` every step moves (to the closest pose), so this is
+        always True there, as no step is refused."""
         if self._view is None or self._pending:
             raise RuntimeError("check_reachable() needs reset() first and no step half done")
         a, _ = self._check_action(action)
@@ -392,6 +394,12 @@ class NextBestViewEnv(gym.Env):
         :meth:`new_view_thresholds`): a turn of a few degrees or a shift of a few millimetres
         is the same view, not a new one."""
         deg, metres = self.new_view_thresholds()
+        if self.cfg.env.new_view_min_rotation_deg == -1:  # the rule before: within, inclusive
+            return any(
+                np.linalg.norm(p[:3] - pose[:3]) <= metres
+                and quat_angle_deg(p[3:], pose[3:]) <= deg
+                for p in self._fused_poses
+            )
         return any(
             np.linalg.norm(p[:3] - pose[:3]) < metres and quat_angle_deg(p[3:], pose[3:]) < deg
             for p in self._fused_poses

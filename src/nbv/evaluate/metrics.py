@@ -5,8 +5,10 @@ Two kinds of decisions are kept apart (ARCHITECTURE: "two ways to observe"):
   largest C_diff, which needs the true label. It is shown, and named, as an oracle.
 - label-free: the new view the classifier itself is most confident about, and the class
   probabilities fused over the new views so far (product rule). A deployed system can make these
-  decisions. A new view is the start view or a step's view where the arm reached the pose and the
-  object is fully in view; a refused step repeats the old view and is not counted again.
+  decisions. A new view is the start view or a step's view where the arm reached the pose, the
+  object is fully in view and the pose is far enough from every view fused before
+  (``env.new_view_min_rotation_deg`` / ``_position_m``; steps.csv's ``new_view``); a refused
+  step repeats the old view and is not counted again.
 """
 
 from __future__ import annotations

@@ -142,7 +142,7 @@ def validation_curves(run: Path) -> Path | None:
                 ax.axhline(float(random_row[column]), color=line.get_color(), ls="--", lw=1)
                 references += 1
     if references:
-        ax.plot([], [], color="0.3", ls="--", lw=1, label="random views (same starts)")
+        ax.plot([], [], color="0.3", ls="--", lw=1, label="blind random views (same starts)")
     ax.set_xlabel("training steps")
     labels = {"cdiff": "validation mean C_diff", "fused_cdiff": "validation fused C_diff"}
     # one kind of curve: its name; both (agents picked differently): the legend says which

@@ -17,7 +17,13 @@ from nbv.errors import ConfigError, DataError
 from nbv.io import atomic_write_text
 from nbv.machine import machine_info
 from nbv.paper import MODEL_LABELS
-from nbv.results import EvalSummary, ImageSetManifest, TrainingSummary, load_policy_metrics
+from nbv.results import (
+    EvalSummary,
+    ImageSetManifest,
+    TrainingSummary,
+    load_policy_metrics,
+    policy_folder,
+)
 from nbv.run import RunLayout
 
 #: The machine section of the report: these keys of :func:`nbv.machine.machine_info`.
@@ -102,7 +108,7 @@ def _seed_metrics(runs: list[Path]) -> _PerRun:
                 continue
             s = EvalSummary.load(files.summary)
             for policy in s.policies:
-                path = files.metrics(policy)
+                path = files.metrics(policy_folder(s.protocol, policy))
                 if path.exists():
                     m = load_policy_metrics(path)
                     kept = {k: m[k] for k in _SEED_KEYS if k in m}
@@ -237,7 +243,7 @@ def seed_table(runs: list[Path]) -> list[str]:
     if strongest and diffs:
         head_rows = {a: {p: diffs[a][p]} for a, p in strongest.items() if p in diffs.get(a, {})}
         lines = [
-            "The agent minus the strongest label-free baseline (no label, no simulator "
+            "Each deployable agent minus its strongest label-free baseline (no label, no simulator "
             "look-ahead; the one with the highest mean fused accuracy after all actions over the "
             "runs), points of fused accuracy after k actions, paired on each run's start poses: "
             "each run's difference, then mean [95 % t-interval over the runs]; **bold**: the "
@@ -267,24 +273,26 @@ def seed_table(runs: list[Path]) -> list[str]:
 def _strongest_over_runs(
     per_run: _PerRun, acc: dict[str, dict[str, list[list[float]]]]
 ) -> dict[str, str]:
-    """agent -> its strongest label-free baseline over the runs: of the deployable policies
-    other than the agent, the highest mean fused accuracy after all actions."""
+    """deployable agent -> its strongest label-free baseline over the runs: of the deployable
+    policies other than the agent that every run of the agent has, the highest mean fused
+    accuracy after all actions (a tie: the first in the evaluation's order)."""
     deployable = {
         (agent, policy)
         for by_agent in per_run
         for agent, by_policy in by_agent.items()
         for policy, m in by_policy.items()
-        if m.get("deployable") and policy != "agent"
+        if m.get("deployable")
     }
     out = {}
     for agent, by_policy in acc.items():
-        means = {
+        runs = len(by_policy.get("agent", []))
+        means = {  # only baselines of every run the agent is in: the same runs compared
             p: float(np.mean([c[-1] for c in cs]))
             for p, cs in by_policy.items()
-            if (agent, p) in deployable
+            if p != "agent" and (agent, p) in deployable and len(cs) == runs
         }
-        if means and "agent" in by_policy:
-            out[agent] = max(means, key=lambda p: means[p])
+        if means and runs and (agent, "agent") in deployable:
+            out[agent] = max(means, key=lambda p: means[p])  # a tie: the first in eval order
     return out
 
 
@@ -496,7 +504,7 @@ def headline(summaries: list[EvalSummary]) -> list[str]:
         for k in ks:
             rows.append(
                 f"| {s.mode} | {s.agent} | {best} | {k} | "
-                f"{_pct(_at(a, k))} | {_pct(_at(b, k))} | "
+                f"{_pct(_at(a, k, s.steps))} | {_pct(_at(b, k, s.steps))} | "
                 f"{_diff_cell(by_k[k] if k < len(by_k) else None)} |"
             )
     if not rows:
@@ -527,10 +535,12 @@ def headline(summaries: list[EvalSummary]) -> list[str]:
     return lines + _all_policies(summaries)
 
 
-def _at(h: dict[str, Any], k: int) -> float | None:
+def _at(h: dict[str, Any], k: int, steps: int) -> float | None:
+    """A policy's fused accuracy after k actions (summaries before the curve have the level
+    after all ``steps`` only)."""
     curve = h.get("accuracy_fused_vs_actions")
     if curve is None:
-        return h["accuracy_fused"] if k == -1 else None
+        return h["accuracy_fused"] if k == steps else None
     return curve[k] if k < len(curve) else None
 
 

@@ -182,7 +182,7 @@ class Sweep(SweepBlind):
 
 
 class _LookAhead(Baseline):
-    """Look ahead at K random candidate poses (drawn like ``random``'s) with the step's own move
+    """Look ahead at K random candidate poses (drawn like ``random_blind``'s) with the step's own move
     (:meth:`NextBestViewEnv.look_ahead`) and take the one with the best ``score`` among those that
     bring a new view (reached, in view, not seen before); when none does, a reachable one; when
     the arm reaches none of the K, it stays (``no_candidate``): a refused candidate is never
@@ -242,14 +242,19 @@ class FixedTour(Baseline):
 
     ``tour`` holds, for each action t, the library's turns in the order of preference the
     selection gave (:func:`nbv.policies.tour.choose_tour`); at test the first the arm reaches
-    (IK check, at most ``reach_tries``) and that this episode has not taken yet is commanded."""
+    (IK check, at most ``reach_tries``) that is not within ``env.new_view_min_rotation_deg`` of
+    a turn this episode took (itself included) is commanded."""
 
     name = "fixed_tour"
 
     def __init__(self, env: Any, tour: dict[str, Any], **kwargs: Any) -> None:
+        from nbv.policies.tour import too_close
+
         super().__init__(env, **kwargs)
         self.library = np.asarray(tour["library"], dtype=np.float64)
         self.ranking = [list(map(int, r)) for r in tour["ranking"]]
+        # a turn too close to one taken brings no new view: it is passed over like a taken one
+        self.close = too_close(self.library, env.new_view_thresholds()[0])
         self.taken: set[int] = set()
 
     def reset(self, info: dict[str, Any]) -> None:
@@ -258,7 +263,8 @@ class FixedTour(Baseline):
 
     def next_action(self) -> np.ndarray:
         ranking = self.ranking[min(self.t, len(self.ranking)) - 1]
-        for r in [r for r in ranking if r not in self.taken][: self.reach_tries]:
+        fresh = [r for r in ranking if not any(self.close[r, t] for t in self.taken)]
+        for r in fresh[: self.reach_tries]:
             action = self.env.box.from_pose(turned(self.start_pose, self.library[r]))
             if self.env.check_reachable(action):
                 self.taken.add(r)

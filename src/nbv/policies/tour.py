@@ -7,7 +7,9 @@ pose's orientation in the world frame about the object's origin (the position st
 is looked at once from each validation start (the step's own move, from the start pose's joints;
 no new view where the arm cannot reach it or the object leaves the image). The tour is then
 chosen greedily, action by action: the turn whose view, fused with the views chosen before it,
-gives the largest mean C_diff of the fused probabilities over the validation starts (the label
+gives the largest mean C_diff of the fused probabilities over the validation starts (a turn
+within ``env.new_view_min_rotation_deg`` of one chosen before adds nothing: at test it would
+bring no new view) (the label
 is used here, on validation data only, as a classifier's training does). For each action the
 whole ranking is kept, so that at test an unreachable turn is replaced by the next-ranked one.
 """
@@ -19,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from nbv.classifier.metrics import confidence_difference, fuse_probabilities
-from nbv.geometry import random_quat_uniform
+from nbv.geometry import quat_angle_deg, random_quat_uniform
 from nbv.policies.baselines import turned
 from nbv.seeding import make_rng
 
@@ -60,29 +62,46 @@ def _fuse_where_seen(fused: np.ndarray, view: np.ndarray) -> np.ndarray:
     return out
 
 
+def too_close(library: np.ndarray, min_deg: float) -> np.ndarray:
+    """(L, L) bool: turns a and b give the same view (of any start) when they are less than
+    ``min_deg`` apart: the start turned by a and by b differ by the angle between a and b."""
+    lib = np.asarray(library, dtype=np.float64)
+    angles = np.array([[float(quat_angle_deg(a, b)) for b in lib] for a in lib])
+    return angles < min_deg
+
+
 def choose_tour(
-    views: np.ndarray, true: np.ndarray, steps: int
+    views: np.ndarray, true: np.ndarray, steps: int, close: np.ndarray | None = None
 ) -> tuple[list[list[int]], list[float]]:
     """The greedy choice over the looked-at views (S, 1 + L, C; index 0 the start view, NaN: no
     new view there): for each of ``steps`` actions, the library's turns (0-based) ranked by the
     mean fused C_diff over the starts that they give after the turns chosen before them, best
     first (a turn chosen once is not ranked again; once all are chosen the last ranking
-    repeats), and the mean fused C_diff after each chosen turn."""
+    repeats), and the mean fused C_diff after each chosen turn. ``close`` (L, L, from
+    :func:`too_close`): a turn too close to one chosen before brings no new view (it would not
+    be fused at test), so it adds nothing here either."""
     n_turns = views.shape[1] - 1
     fused = views[:, 0].copy()
     chosen: list[int] = []
     ranking: list[list[int]] = []
     levels: list[float] = []
+    nothing = np.full_like(views[:, 0], np.nan)
+
+    def view(r: int) -> np.ndarray:
+        if close is not None and any(close[r, c] for c in chosen):
+            return nothing
+        return views[:, 1 + r]
+
     for _ in range(steps):
         left = [r for r in range(n_turns) if r not in chosen]
         if not left:
             ranking.append(list(ranking[-1]))
             levels.append(levels[-1])
             continue
-        scores = [_fused_cdiff(_fuse_where_seen(fused, views[:, 1 + r]), true) for r in left]
+        scores = [_fused_cdiff(_fuse_where_seen(fused, view(r)), true) for r in left]
         order = [left[i] for i in np.argsort(-np.asarray(scores), kind="stable")]
+        fused = _fuse_where_seen(fused, view(order[0]))
         chosen.append(order[0])
-        fused = _fuse_where_seen(fused, views[:, 1 + order[0]])
         ranking.append(order)
         levels.append(max(scores))
     return ranking, levels
@@ -95,7 +114,9 @@ def make_tour(
     and the validation mean fused C_diff after each."""
     library = tour_library(seed, n_turns)
     views, true = look_at_library(env, starts, library)
-    ranking, levels = choose_tour(views, true, steps)
+    ranking, levels = choose_tour(
+        views, true, steps, too_close(library, env.new_view_thresholds()[0])
+    )
     return {
         "library": library.tolist(),
         "ranking": ranking,
