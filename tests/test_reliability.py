@@ -471,3 +471,77 @@ def test_a_classifier_checkpoint_with_changed_bytes_is_refused(
     # a checkpoint written before the records existed is read as before
     hash_record(best).unlink()
     Predictor.from_checkpoint(best)
+
+
+def test_a_full_disk_is_one_line_naming_the_path_and_nothing_is_torn(
+    tmp_path: Path, monkeypatch, capsys
+):
+    import errno
+
+    import nbv.io
+    from nbv.io import atomic_save_with, atomic_write_text
+
+    target = tmp_path / "a" / "file.txt"
+    atomic_write_text(target, "before")
+
+    def full(fd: int) -> None:
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(nbv.io.os, "fsync", full)
+    with pytest.raises(OSError) as err:
+        atomic_write_text(target, "after")
+    assert err.value.errno == errno.ENOSPC and err.value.filename == str(target)
+    assert target.read_text() == "before" and sorted(p.name for p in target.parent.iterdir()) == [
+        "file.txt"
+    ]
+    monkeypatch.undo()
+
+    # torch reports a full disk as its own RuntimeError: with no space left it is one too
+    class NoSpace:
+        f_bavail, f_frsize = 0, 4096
+
+    monkeypatch.setattr(nbv.io.os, "statvfs", lambda p: NoSpace())
+
+    def torch_like(p: Path) -> None:
+        p.write_bytes(b"partial")
+        raise RuntimeError(
+            "[enforce fail at inline_container.cc:672] . PytorchStreamWriter failed writing "
+            "file data/0: file write failed"
+        )
+
+    with pytest.raises(OSError) as err:
+        atomic_save_with(tmp_path / "a" / "model.zip", torch_like)
+    assert err.value.errno == errno.ENOSPC and err.value.filename.endswith("model.zip")
+    assert sorted(p.name for p in target.parent.iterdir()) == ["file.txt"]
+    monkeypatch.undo()
+    with pytest.raises(RuntimeError, match="file write failed"):  # space left: not a full disk
+        atomic_save_with(tmp_path / "a" / "model.zip", torch_like)
+
+    # through the CLI, the disk full after the run's config.yaml was written: one line with
+    # the path and what to do, no traceback, exit 2
+    calls = []
+    real_fsync = os.fsync
+
+    def full_after_the_first(fd: int) -> None:
+        calls.append(fd)
+        if len(calls) > 1:
+            full(fd)
+        real_fsync(fd)
+
+    monkeypatch.setattr(nbv.io.os, "fsync", full_after_the_first)
+    run = tmp_path / "run"
+    assert main(["dataset", "generate", "--config", "tiny", "--run", str(run)]) == 2
+    err_text = capsys.readouterr().err.strip()
+    assert len(err_text.splitlines()) == 1 and "Traceback" not in err_text
+    assert "No space left on device" in err_text and "run the same command again" in err_text
+    assert str(run) in err_text
+    # a read-only folder, likewise
+    monkeypatch.undo()
+
+    def read_only(fd: int) -> None:
+        raise OSError(errno.EROFS, "Read-only file system")
+
+    monkeypatch.setattr(nbv.io.os, "fsync", read_only)
+    with pytest.raises(OSError, match="Read-only") as err:
+        atomic_write_text(target, "after")
+    assert err.value.filename == str(target)

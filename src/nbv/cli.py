@@ -557,8 +557,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return int(args.handler(args) or 0)
     except OSError as exc:  # a full disk, a read-only folder, a path through a file, ...
+        from nbv.io import STORAGE_ERRNOS
+
         where = f"{exc.filename}: " if exc.filename else ""
-        print(f"nbv: error: {where}{exc.strerror or exc}", file=sys.stderr)
+        advice = (
+            " (nothing torn was left: free space or make the folder writable, then run the "
+            "same command again; it resumes)"
+            if exc.errno in STORAGE_ERRNOS
+            else ""
+        )
+        print(f"nbv: error: {where}{exc.strerror or exc}{advice}", file=sys.stderr)
         return 2
     except NbvError as exc:
         new_run = getattr(args, "new_run", None)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import errno
 import json
 import os
 import tempfile
@@ -26,12 +27,36 @@ def _file_mode() -> int:
 _FILE_MODE = _file_mode()
 
 
+#: errors of the storage, not of the data: a full disk or quota, a read-only or forbidden folder
+STORAGE_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM, errno.EFBIG)
+
+
+def storage_error(exc: BaseException, path: Path) -> OSError | None:
+    """``exc`` as an ``OSError`` naming ``path`` when the storage failed while writing it (None:
+    another error). Libraries that write themselves report a full disk their own way (torch:
+    ``RuntimeError: [enforce fail at inline_container.cc] ... file write failed``): such an
+    error while the disk has no space left is a full disk too."""
+    if isinstance(exc, OSError) and exc.errno in STORAGE_ERRNOS:
+        return OSError(exc.errno, exc.strerror or os.strerror(exc.errno), str(path))
+    if isinstance(exc, (OSError, RuntimeError)) and "write failed" in str(exc):
+        with suppress(OSError):
+            st = os.statvfs(path.parent)
+            if st.f_bavail * st.f_frsize < 1 << 20:
+                return OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
+    return None
+
+
 @contextmanager
 def atomic_open(path: Path | str, mode: str = "wb") -> Iterator[BinaryIO]:
-    """Open a temporary file beside ``path``; on success fsync and rename it over ``path``."""
+    """Open a temporary file beside ``path``; on success fsync and rename it over ``path``. A
+    storage failure (:func:`storage_error`) is raised as an ``OSError`` naming ``path``, after
+    the temporary file is removed: nothing torn is left."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    except OSError as exc:
+        raise storage_error(exc, path) or exc from None
     try:
         os.fchmod(fd, _FILE_MODE)
         with os.fdopen(fd, mode) as fh:
@@ -39,9 +64,12 @@ def atomic_open(path: Path | str, mode: str = "wb") -> Iterator[BinaryIO]:
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
+        error = storage_error(exc, path)
         with suppress(FileNotFoundError):
             os.unlink(tmp)
+        if error is not None:
+            raise error from None
         raise
 
 
@@ -102,20 +130,26 @@ def atomic_save_npz(path: Path | str, arrays: dict[str, np.ndarray]) -> None:
 def atomic_save_with(path: Path | str, writer: Callable[[Path], None]) -> None:
     """For libraries that insist on writing to a path themselves (torch, SB3, matplotlib)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     # unique per call (two processes on one folder must not share a temp file), same suffix
     # (some writers pick the format by it)
-    fd, name = tempfile.mkstemp(
-        prefix=f".{path.name}.", suffix=f".tmp{path.suffix}", dir=path.parent
-    )
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, name = tempfile.mkstemp(
+            prefix=f".{path.name}.", suffix=f".tmp{path.suffix}", dir=path.parent
+        )
+    except OSError as exc:
+        raise storage_error(exc, path) or exc from None
     os.close(fd)
     tmp = Path(name)
     try:
         writer(tmp)
         os.chmod(tmp, _FILE_MODE)
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
+        error = storage_error(exc, path)
         tmp.unlink(missing_ok=True)
+        if error is not None:
+            raise error from None
         raise
 
 

@@ -93,8 +93,10 @@ class World:
 
     def close(self) -> None:
         if self.id >= 0:
-            with contextlib.suppress(Exception):  # already gone
+            try:  # noqa: SIM105 - a bare try: contextlib may be gone at interpreter exit
                 self.p.disconnect(physicsClientId=self.id)
+            except Exception:  # already gone
+                pass
             self.id = -1
 
     def __enter__(self) -> World:
@@ -104,5 +106,9 @@ class World:
         self.close()
 
     def __del__(self) -> None:  # pragma: no cover - best effort
-        with contextlib.suppress(Exception):
+        # at interpreter exit the module's globals (contextlib) may be gone already: a bare
+        # try, so an error that left a world open ends in its own line, not a second traceback
+        try:  # noqa: SIM105
             self.close()
+        except Exception:
+            pass
