@@ -114,6 +114,61 @@ def test_a_crafted_replay_buffer_runs_no_code(tiny_run: Path, tmp_path: Path):
     assert not marker.exists()
 
 
+def _craft_zip(path: Path, marker: Path) -> None:
+    """Replace one of the cloudpickled values in an SB3 zip's ``data`` by a payload that would
+    create ``marker`` when unpickled (what SB3's load does with every such value)."""
+    import base64
+    import pickle
+    import zipfile
+
+    class Evil:
+        def __reduce__(self):  # type: ignore[no-untyped-def]
+            return (os.system, (f"touch {marker}",))
+
+    with zipfile.ZipFile(path) as z:
+        entries = {name: z.read(name) for name in z.namelist()}
+    data = json.loads(entries["data"])
+    data["lr_schedule"] = {":serialized:": base64.b64encode(pickle.dumps(Evil())).decode()}
+    entries["data"] = json.dumps(data).encode()
+    with zipfile.ZipFile(path, "w") as z:
+        for name, raw in entries.items():
+            z.writestr(name, raw)
+
+
+def test_a_crafted_agent_zip_runs_no_code(tiny_run: Path, tmp_path: Path, capsys):
+    """A model.zip (resumed by `nbv agent train`) or best_model.zip (evaluated by `nbv
+    evaluate` and `nbv reproduce`) whose data holds a pickle payload: SB3's own load runs it;
+    nbv refuses it in one line and nothing runs."""
+    from stable_baselines3 import SAC
+
+    from nbv.io import file_sha256
+
+    run = _agent_run(tiny_run, tmp_path)
+    out = run / "agents" / "agent4"
+    marker = tmp_path / "pwned"
+    best = out / "best_model.zip"
+    _craft_zip(best, marker)
+    SAC.load(best)  # what made it dangerous: stable-baselines3 alone runs the payload
+    assert marker.exists()
+    marker.unlink()
+    assert main(["evaluate", "--agent", "agent4", "--run", str(run)]) == 2
+    err = capsys.readouterr().err
+    assert "best_model.zip" in err and "never saves" in err and len(err.strip().splitlines()) == 1
+    assert not marker.exists()
+    # the checkpoint a resume reads, its hash fixed by the attacker
+    (out / "training.json").unlink()
+    model = out / "checkpoints" / "step_000000060" / "model.zip"
+    _craft_zip(model, marker)
+    state = json.loads((out / "checkpoint.json").read_text())
+    state["sha256"]["model.zip"] = file_sha256(model)
+    (out / "checkpoint.json").write_text(json.dumps(state))
+    proc = _nbv("agent", "train", "--agent", "agent4", "--run", str(run))
+    assert proc.returncode == 2
+    assert "model.zip" in proc.stderr and "never saves" in proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert not marker.exists()
+
+
 def test_damaged_checkpoint_files_are_one_line_errors(tiny_run: Path, tmp_path: Path, capsys):
     run = _agent_run(tiny_run, tmp_path)
     out = run / "agents" / "agent4"

@@ -305,8 +305,11 @@ def evaluate_agent(cfg: ExperimentConfig, run: Path, agent: str) -> EvalSummary:
             if policy_name == "agent":
                 from stable_baselines3 import SAC
 
+                from nbv.agent.safe_zip import safe_custom_objects
+
+                custom = safe_custom_objects(best)  # no code from the file runs
                 try:
-                    policy: Any = SAC.load(best, device=acfg.agent.device)
+                    policy: Any = SAC.load(best, device=acfg.agent.device, custom_objects=custom)
                 except Exception as exc:
                     raise DataError(
                         f"agent checkpoint {str(best)!r} cannot be loaded ({type(exc).__name__}); "

@@ -326,7 +326,10 @@ def _load_or_create(
             model.set_parameters(str(init), exact_match=True, device=model.device)
             log(f"[{name}] initialised from {init}")
         return model
+    from nbv.agent.safe_zip import safe_custom_objects
+
     folder = files.dir / state["folder"]
+    custom = safe_custom_objects(folder / "model.zip")  # no code from the file runs
     try:
         model = algo.load(
             folder / "model.zip",
@@ -334,6 +337,7 @@ def _load_or_create(
             device=cfg.agent.device,
             tensorboard_log=str(files.tensorboard),
             force_reset=False,  # keep the saved observation: the restored envs must match it
+            custom_objects=custom,
         )
     except Exception as exc:
         raise DataError(

@@ -1,0 +1,99 @@
+"""Loading an SB3 agent zip without running code from it.
+
+stable-baselines3 saves a model as a zip whose ``data`` entry is JSON, with some values
+cloudpickled (the policy class, the spaces, the learning-rate schedule, the last observation,
+...), and its ``load`` unpickles those: a crafted ``model.zip`` or ``best_model.zip`` in a run
+folder would run its code (a SHA-256 beside it does not help, it lives in the same folder). The
+weights (``policy.pth`` and the optimisers) are read by SB3 with ``torch.load(weights_only=True)``.
+
+:func:`safe_custom_objects` unpickles each of those values itself with an unpickler that finds
+only the classes and functions that nbv's own agents hold (the "restricting globals" recipe
+of Python's pickle documentation) and gives the results to SB3 as ``custom_objects``, which SB3
+then uses instead of unpickling anything. A value that needs anything else is refused with a
+one-line :class:`~nbv.errors.DataError` before SB3 reads the file.
+"""
+
+from __future__ import annotations
+
+import base64
+import io
+import json
+import pickle
+import zipfile
+from pathlib import Path
+from typing import Any
+
+from nbv.errors import DataError
+
+#: (module, name) of everything a pickled value of nbv's agents may refer to: classes that are
+#: rebuilt from their state (no code of the file runs) and numpy's own rebuilders
+ALLOWED = frozenset(
+    {
+        ("collections", "deque"),
+        ("gymnasium.spaces.box", "Box"),
+        ("numpy", "dtype"),
+        ("numpy", "ndarray"),
+        ("numpy._core.numeric", "_frombuffer"),
+        ("numpy.core.numeric", "_frombuffer"),
+        ("numpy._core.multiarray", "_reconstruct"),
+        ("numpy.core.multiarray", "_reconstruct"),
+        ("numpy.random._pcg64", "PCG64"),
+        ("numpy.random._pickle", "__bit_generator_ctor"),
+        ("numpy.random._pickle", "__generator_ctor"),
+        ("numpy.random.bit_generator", "SeedSequence"),
+        ("numpy.random.bit_generator", "__pyx_unpickle_SeedSequence"),
+        ("stable_baselines3.common.buffers", "ReplayBuffer"),
+        ("stable_baselines3.common.type_aliases", "TrainFreq"),
+        ("stable_baselines3.common.type_aliases", "TrainFrequencyUnit"),
+        ("stable_baselines3.common.utils", "ConstantSchedule"),
+        ("stable_baselines3.common.utils", "FloatSchedule"),
+        ("stable_baselines3.sac.policies", "SACPolicy"),
+        ("torch.nn.modules.activation", "ReLU"),
+    }
+)
+
+
+class _Refused(Exception):
+    pass
+
+
+class _RestrictedUnpickler(pickle.Unpickler):
+    def find_class(self, module: str, name: str) -> Any:
+        if (module, name) not in ALLOWED:
+            raise _Refused(f"{module}.{name}")
+        return super().find_class(module, name)
+
+
+def safe_custom_objects(path: Path | str) -> dict[str, Any]:
+    """Every pickled value of the zip's ``data``, unpickled with :data:`ALLOWED` only, to pass
+    to ``SAC.load(..., custom_objects=...)`` (then SB3 unpickles nothing). Anything else, or a
+    file that is not such a zip, is a :class:`DataError` naming the file and the value."""
+    path = Path(path)
+    try:
+        with zipfile.ZipFile(path) as archive:
+            data = json.loads(archive.read("data"))
+    except (OSError, KeyError, ValueError, zipfile.BadZipFile) as exc:
+        raise DataError(
+            f"agent checkpoint {str(path)!r} is not a stable-baselines3 zip ({type(exc).__name__})"
+        ) from None
+    if not isinstance(data, dict):
+        raise DataError(f"agent checkpoint {str(path)!r}: its data entry is not a mapping")
+    out: dict[str, Any] = {}
+    for key, value in data.items():
+        if not (isinstance(value, dict) and ":serialized:" in value):
+            continue
+        try:
+            raw = base64.b64decode(value[":serialized:"])
+            out[key] = _RestrictedUnpickler(io.BytesIO(raw)).load()
+        except _Refused as exc:
+            raise DataError(
+                f"agent checkpoint {str(path)!r}: its value {key!r} needs {exc}, which nbv "
+                "never saves in an agent (it could run code); not loaded. Delete the file and "
+                "rerun to train or evaluate again"
+            ) from None
+        except Exception as exc:
+            raise DataError(
+                f"agent checkpoint {str(path)!r}: its value {key!r} is damaged "
+                f"({type(exc).__name__}); delete the file and rerun"
+            ) from None
+    return out
