@@ -600,3 +600,26 @@ def test_a_full_disk_is_one_line_naming_the_path_and_nothing_is_torn(
     with pytest.raises(OSError, match="Read-only") as err:
         atomic_write_text(target, "after")
     assert err.value.filename == str(target)
+
+
+def test_identical_agent_trainings_give_identical_zips(tiny_run: Path, tmp_path: Path):
+    """SB3's zips held memory addresses and the time: agent_sha256 in metrics.json differed
+    between identical runs. Now the same bytes, and they still load (safely) and resume."""
+    import zipfile
+
+    from stable_baselines3 import SAC
+
+    from nbv.agent.safe_zip import safe_custom_objects
+
+    a = _agent_run(tiny_run, tmp_path)
+    files = ("agents/agent4/best_model.zip", "agents/agent4/checkpoints/step_000000060/model.zip")
+    first = {rel: (a / rel).read_bytes() for rel in files}
+    shutil.rmtree(a / "agents" / "agent4")
+    time.sleep(1.1)  # another second: the zip's clock would differ
+    assert main(["agent", "train", "--agent", "agent4", "--run", str(a)]) == 0
+    for rel in files:
+        assert (a / rel).read_bytes() == first[rel], rel
+        assert b" at 0x" not in zipfile.ZipFile(a / rel).read("data")
+    best = a / "agents/agent4/best_model.zip"
+    model = SAC.load(best, custom_objects=safe_custom_objects(best))
+    assert model.num_timesteps > 0

@@ -10,7 +10,8 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
-from nbv.io import atomic_save_with, atomic_write_csv
+from nbv.agent.safe_zip import save_model_zip
+from nbv.io import atomic_write_csv
 from nbv.run import AgentFiles
 
 
@@ -69,7 +70,7 @@ class Validation(BaseCallback):
         value = row[self.key]
         if value > self.best:
             self.best = value
-            atomic_save_with(self.files.best, lambda p: model.save(p))
+            save_model_zip(model, self.files.best)
         what = "mean C_diff" if self.key == "mean_cdiff" else "fused C_diff"
         self.log(
             f"[{self.files.dir.name}] step {model.num_timesteps}: validation {what} "

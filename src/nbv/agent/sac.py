@@ -21,12 +21,12 @@ from typing import Any
 import numpy as np
 
 from nbv import paper
+from nbv.agent.safe_zip import save_model_zip
 from nbv.config import ExperimentConfig, save_config, selection_metric
 from nbv.env.factory import make_vec_env, vec_env_kind
 from nbv.errors import ConfigError, DataError
 from nbv.io import (
     atomic_save_npz,
-    atomic_save_with,
     atomic_write_json,
     file_sha256,
     read_json,
@@ -391,7 +391,7 @@ def write_checkpoint(
         hashes = committed["sha256"]
         folder = out / committed["folder"]
     else:
-        atomic_save_with(folder / "model.zip", lambda p: model.save(p))
+        save_model_zip(model, folder / "model.zip")
         save_replay_buffer(model.replay_buffer, folder / "replay_buffer.npz")
         save_generators(model, folder / "generators.json", at_starts)
         hashes = {f: file_sha256(folder / f) for f in _CHECKPOINT_FILES}

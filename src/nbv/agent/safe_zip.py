@@ -1,4 +1,5 @@
-"""Loading an SB3 agent zip without running code from it.
+"""Agent zips (stable-baselines3's format): loaded without running code from them, saved so
+that identical runs give identical files.
 
 stable-baselines3 saves a model as a zip whose ``data`` entry is JSON, with some values
 cloudpickled (the policy class, the spaces, the learning-rate schedule, the last observation,
@@ -19,7 +20,9 @@ import base64
 import io
 import json
 import pickle
+import re
 import zipfile
+from collections import deque
 from pathlib import Path
 from typing import Any
 
@@ -97,3 +100,44 @@ def safe_custom_objects(path: Path | str) -> dict[str, Any]:
                 f"({type(exc).__name__}); delete the file and rerun"
             ) from None
     return out
+
+
+#: a memory address in the readable part of SB3's ``data`` ("<function f at 0x7f5a...>")
+_ADDRESS = re.compile(r" at 0x[0-9a-f]+")
+
+
+def save_model_zip(model: Any, path: Path | str) -> None:
+    """``model.save`` atomically, then made reproducible: SB3 writes the readable copies of its
+    pickled values with memory addresses in them, the wall-clock start of ``learn()``, each
+    episode's elapsed time, and stamps some entries with the time, so two identical runs made
+    different files (and ``agent_sha256`` in metrics.json differed). The addresses are dropped
+    (SB3 reads only the pickled part of those values), the times saved as 0 and every entry is
+    dated 1980-01-01, as SB3 already dates the weights. (The run folder's path, in
+    ``tensorboard_log``, stays: the same run in another folder is another file.)"""
+    from nbv.io import atomic_save_with
+
+    def write(tmp: Path) -> None:
+        # the wall clock: when learn() started (reset by every learn()) and each episode's
+        # elapsed time in the Monitor's records (logged nowhere); saved as 0
+        started, episodes = model.start_time, model.ep_info_buffer
+        model.start_time = 0
+        if episodes is not None:
+            model.ep_info_buffer = deque(
+                ({**e, "t": 0.0} if "t" in e else e for e in episodes), maxlen=episodes.maxlen
+            )
+        try:
+            model.save(tmp)
+        finally:
+            model.start_time, model.ep_info_buffer = started, episodes
+        with zipfile.ZipFile(tmp) as z:
+            entries = [(info, z.read(info.filename)) for info in z.infolist()]
+        with zipfile.ZipFile(tmp, "w") as z:
+            for info, raw in entries:
+                if info.filename == "data":
+                    raw = _ADDRESS.sub("", raw.decode()).encode()
+                fixed = zipfile.ZipInfo(info.filename, date_time=(1980, 1, 1, 0, 0, 0))
+                fixed.compress_type = info.compress_type
+                fixed.external_attr = info.external_attr
+                z.writestr(fixed, raw)
+
+    atomic_save_with(path, write)
