@@ -623,3 +623,30 @@ def test_identical_agent_trainings_give_identical_zips(tiny_run: Path, tmp_path:
     best = a / "agents/agent4/best_model.zip"
     model = SAC.load(best, custom_objects=safe_custom_objects(best))
     assert model.num_timesteps > 0
+
+
+def test_a_damaged_meta_file_is_regenerated(tiny_run: Path, tmp_path: Path):
+    """Random bytes inside a chunk's meta file (not in the member that was read): `dataset
+    generate` said done and export-png failed with zipfile.BadZipFile. Now every member is
+    checked and the chunk is made again, identically."""
+    import zipfile
+
+    from nbv.data.generate import chunk_problem
+    from nbv.run import RunLayout
+
+    run = tmp_path / "run"
+    shutil.copytree(tiny_run / "images", run / "images")
+    shutil.copy(tiny_run / "config.yaml", run / "config.yaml")
+    layout = RunLayout(run).image_files
+    meta = layout.meta(1)
+    good = meta.read_bytes()
+    with zipfile.ZipFile(meta) as z:
+        info = z.getinfo("pose_id.npy")
+    at = info.header_offset + 30 + len(info.filename) + 80  # inside pose_id's data
+    damaged = bytearray(good)
+    damaged[at : at + 16] = bytes(range(16))
+    meta.write_bytes(bytes(damaged))
+    assert chunk_problem(layout, 1) == f"{meta} is damaged"
+    assert main(["dataset", "generate", "--run", str(run)]) == 0
+    assert meta.read_bytes() == good
+    assert main(["dataset", "export-png", "--run", str(run), "--out", str(tmp_path / "png")]) == 0

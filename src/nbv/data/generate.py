@@ -170,8 +170,12 @@ def chunk_problem(
         return f"{path} is missing"
     try:
         with np.load(path, allow_pickle=False) as z:
-            z["label"]
-            hashes = {k[len("sha256_") :]: str(z[k]) for k in z.files if k.startswith("sha256_")}
+            # every member read: the zip's CRC of each is checked (a damaged pose_id went
+            # unnoticed until export-png read it)
+            members = {k: z[k] for k in z.files}
+            hashes = {
+                k[len("sha256_") :]: str(v) for k, v in members.items() if k.startswith("sha256_")
+            }
     except Exception:
         return f"{path} is damaged"
     if not hashes:
