@@ -650,3 +650,24 @@ def test_a_damaged_meta_file_is_regenerated(tiny_run: Path, tmp_path: Path):
     assert main(["dataset", "generate", "--run", str(run)]) == 0
     assert meta.read_bytes() == good
     assert main(["dataset", "export-png", "--run", str(run), "--out", str(tmp_path / "png")]) == 0
+
+
+def test_damaged_evaluation_files_are_rebuilt_by_rerunning(tiny_run: Path, tmp_path: Path, capsys):
+    """steps.csv cut short or metrics.json damaged after an evaluation finished: the rerun said
+    nothing and reused them. Now each is noticed (steps.csv's SHA-256 is in metrics.json) and
+    that policy is evaluated again, to the same files."""
+    run = _agent_run(tiny_run, tmp_path)
+    files_dir = run / "eval" / "agent4"
+    assert main(["evaluate", "--agent", "agent4", "--run", str(run)]) == 0
+    steps = files_dir / "random" / "steps.csv"
+    metrics = files_dir / "sweep" / "metrics.json"
+    good_steps, good_metrics = steps.read_bytes(), metrics.read_bytes()
+    steps.write_bytes(good_steps[: len(good_steps) // 2])
+    metrics.write_text("{")
+    capsys.readouterr()
+    assert main(["evaluate", "--agent", "agent4", "--run", str(run)]) == 0
+    out = capsys.readouterr().out
+    assert "[eval agent4/random] its steps.csv is missing or damaged: evaluating again" in out
+    assert "[eval agent4/sweep] its metrics.json is damaged: evaluating again" in out
+    assert "[eval agent4/start_only]" not in out  # intact: reused
+    assert steps.read_bytes() == good_steps and metrics.read_bytes() == good_metrics

@@ -238,6 +238,27 @@ def train_agent(
     return summary
 
 
+def _reusable(files: Any, policy: str, inputs: dict[str, Any]) -> str | None:
+    """Why a policy's finished evaluation cannot be reused (None: it can): its metrics.json is
+    damaged, was computed from other checkpoints or another protocol, or its steps.csv (what
+    the metrics were computed from, hashed in them) is missing or damaged. Each is rebuilt by
+    evaluating again."""
+    from nbv.io import file_sha256
+
+    try:
+        done = load_policy_metrics(files.metrics(policy))
+    except DataError:
+        return "its metrics.json is damaged"
+    if done.get("inputs") != inputs:
+        return "the checkpoints or the evaluation protocol changed since"
+    steps = files.steps(policy)
+    if "steps_sha256" in done and (
+        not steps.exists() or file_sha256(steps) != done["steps_sha256"]
+    ):
+        return "its steps.csv is missing or damaged"
+    return None
+
+
 def evaluation_starts_config(acfg: ExperimentConfig) -> ExperimentConfig:
     """The config the evaluation's start poses are drawn with: the validation starts' draw
     (:func:`nbv.agent.sac.validation_starts`) from another seed, ``eval.episodes_per_object``
@@ -294,27 +315,27 @@ def evaluate_agent(cfg: ExperimentConfig, run: Path, agent: str) -> EvalSummary:
             if policy_name == "agent":
                 inputs["agent_sha256"] = file_sha256(best)
             if files.metrics(policy_name).exists():
-                done = load_policy_metrics(files.metrics(policy_name))
-                if done.get("inputs") == inputs:
-                    results[policy_name] = done
+                why = _reusable(files, policy_name, inputs)
+                if why is None:
+                    results[policy_name] = load_policy_metrics(files.metrics(policy_name))
                     continue
-                log(
-                    f"[eval {name}/{policy_name}] the checkpoints or the evaluation protocol "
-                    "changed since: evaluating again"
-                )
+                log(f"[eval {name}/{policy_name}] {why}: evaluating again")
             if policy_name == "agent":
                 from stable_baselines3 import SAC
 
                 from nbv.agent.safe_zip import safe_custom_objects
 
-                custom = safe_custom_objects(best)  # no code from the file runs
+                advice = (
+                    f"retrain it: delete {str(layout.agent(name).dir)!r} and run `nbv agent "
+                    f"train --agent {agent} --run {run}`"
+                )
+                custom = safe_custom_objects(best, advice)  # no code from the file runs
                 try:
                     policy: Any = SAC.load(best, device=acfg.agent.device, custom_objects=custom)
                 except Exception as exc:
                     raise DataError(
                         f"agent checkpoint {str(best)!r} cannot be loaded ({type(exc).__name__}); "
-                        f"retrain it: delete {str(layout.agent(name).dir)!r} and run `nbv agent "
-                        f"train --agent {agent} --run {run}`"
+                        f"{advice}"
                     ) from None
             else:
                 kwargs: dict[str, Any] = {}
@@ -338,12 +359,14 @@ def evaluate_agent(cfg: ExperimentConfig, run: Path, agent: str) -> EvalSummary:
             rows = rollout(policy, env, starts, e.steps, policy_name, progress=bar.update)
             bar.close()
             atomic_write_csv(files.steps(policy_name), rows)
+            steps_hash = file_sha256(files.steps(policy_name))
             table = {k: np.array([r[k] for r in rows]) for k in rows[0]}
             metrics = evaluate_episodes(to_episodes(table), env.n_classes)
             metrics["description"] = DESCRIPTIONS.get(policy_name, policy_name)
             knows = knowledge(policy_name, acfg.env.observation)
             metrics["knows"], metrics["deployable"] = knows._asdict(), knows.deployable
             metrics["inputs"] = inputs
+            metrics["steps_sha256"] = steps_hash  # what the metrics were computed from
             atomic_write_json(files.metrics(policy_name), metrics)
             results[policy_name] = metrics
     finally:

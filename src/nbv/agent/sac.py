@@ -329,7 +329,10 @@ def _load_or_create(
     from nbv.agent.safe_zip import safe_custom_objects
 
     folder = files.dir / state["folder"]
-    custom = safe_custom_objects(folder / "model.zip")  # no code from the file runs
+    # no code from the file runs
+    custom = safe_custom_objects(
+        folder / "model.zip", f"delete {str(files.dir / CHECKPOINT)!r} to restart this agent"
+    )
     try:
         model = algo.load(
             folder / "model.zip",

@@ -67,20 +67,21 @@ class _RestrictedUnpickler(pickle.Unpickler):
         return super().find_class(module, name)
 
 
-def safe_custom_objects(path: Path | str) -> dict[str, Any]:
+def safe_custom_objects(path: Path | str, advice: str = "delete it and rerun") -> dict[str, Any]:
     """Every pickled value of the zip's ``data``, unpickled with :data:`ALLOWED` only, to pass
     to ``SAC.load(..., custom_objects=...)`` (then SB3 unpickles nothing). Anything else, or a
-    file that is not such a zip, is a :class:`DataError` naming the file and the value."""
+    file that is not such a zip, is a one-line :class:`DataError` naming the file (and the
+    value), ending in ``advice`` (what to delete and rerun)."""
     path = Path(path)
     try:
         with zipfile.ZipFile(path) as archive:
             data = json.loads(archive.read("data"))
+        if not isinstance(data, dict):
+            raise ValueError("data is not a mapping")
     except (OSError, KeyError, ValueError, zipfile.BadZipFile) as exc:
         raise DataError(
-            f"agent checkpoint {str(path)!r} is not a stable-baselines3 zip ({type(exc).__name__})"
+            f"agent checkpoint {str(path)!r} cannot be loaded ({type(exc).__name__}); {advice}"
         ) from None
-    if not isinstance(data, dict):
-        raise DataError(f"agent checkpoint {str(path)!r}: its data entry is not a mapping")
     out: dict[str, Any] = {}
     for key, value in data.items():
         if not (isinstance(value, dict) and ":serialized:" in value):
@@ -91,13 +92,12 @@ def safe_custom_objects(path: Path | str) -> dict[str, Any]:
         except _Refused as exc:
             raise DataError(
                 f"agent checkpoint {str(path)!r}: its value {key!r} needs {exc}, which nbv "
-                "never saves in an agent (it could run code); not loaded. Delete the file and "
-                "rerun to train or evaluate again"
+                f"never saves in an agent (it could run code), so it was not loaded; {advice}"
             ) from None
         except Exception as exc:
             raise DataError(
-                f"agent checkpoint {str(path)!r}: its value {key!r} is damaged "
-                f"({type(exc).__name__}); delete the file and rerun"
+                f"agent checkpoint {str(path)!r} cannot be loaded (its value {key!r} is "
+                f"damaged: {type(exc).__name__}); {advice}"
             ) from None
     return out
 
