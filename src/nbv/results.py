@@ -157,6 +157,8 @@ class EvalSummary(JsonRecord):
     @classmethod
     def upgrade(cls, data: Any) -> Any:
         data = renamed(data)
+        if isinstance(data, dict) and "protocol" not in data and "strongest_baseline" in data:
+            data["protocol"] = 2  # the first summaries of issue 28's protocol had no number
         if isinstance(data, dict) and "protocol" not in data:
             # written before issue 28's protocol: its random and sweep were the blind ones
             for key in ("policies", "agent_minus_policy_fused"):
