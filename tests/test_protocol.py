@@ -481,3 +481,19 @@ def test_an_evaluation_of_the_blind_protocol_is_read_with_the_blind_names(tmp_pa
     lines = seed_table([run])
     assert "| a5 | sweep_blind | 1 | +10.0 |" in lines  # read from the folder eval/a5/sweep
     assert not any("| random |" in line or "| sweep |" in line for line in lines)
+
+
+def test_tied_policies_stay_apart_in_the_accuracy_figure(tmp_path):
+    from nbv.evaluate import plots
+
+    names = ["agent", "start_only", "random", "sweep", "fixed_tour", "random_blind", "oracle"]
+    looks = plots.policy_styles(names)
+    # each policy its own colour, marker and line style, and its own sideways offset
+    assert len({(v["color"], v["marker"], v["ls"]) for v in looks.values()}) == len(names)
+    offsets = [v["offset"] for v in looks.values()]
+    assert len(set(offsets)) == len(names) and max(map(abs, offsets)) <= 0.2
+    assert looks["agent"]["lw"] > looks["random"]["lw"]
+    tied = {"fused": [0.5, 0.5], "most_confident": [0.5, 0.5], "oracle_best": [0.5, 0.5]}
+    path = tmp_path / "acc.png"
+    plots.accuracy_vs_actions({p: tied for p in names}, path, "tied")
+    assert path.stat().st_size > 1000

@@ -163,6 +163,28 @@ def _selection_metric(agent_config: Path) -> str:
     return selection_metric(load_stored(agent_config))
 
 
+_POLICY_MARKERS = ("o", "s", "^", "v", "D", "P", "X", "*", "<", ">", "h", "p")
+_POLICY_LINES = ("-", "--", "-.", ":")
+
+
+def policy_styles(policies: list[str]) -> dict[str, dict[str, Any]]:
+    """A look per policy that stays apart when curves tie: its own colour, marker and line
+    style, and a small sideways offset (at most +-0.2 of an action), the agent drawn first and
+    thicker."""
+    n = len(policies)
+    colours = [f"C{i % 10}" for i in range(n)]
+    return {
+        p: {
+            "color": colours[i],
+            "marker": _POLICY_MARKERS[i % len(_POLICY_MARKERS)],
+            "ls": _POLICY_LINES[i % len(_POLICY_LINES)],
+            "lw": 2.2 if p == "agent" else 1.2,
+            "offset": 0.0 if n == 1 else 0.4 * (i / (n - 1) - 0.5),
+        }
+        for i, p in enumerate(policies)
+    }
+
+
 def accuracy_vs_actions(
     curves: dict[str, dict[str, list[float]]],
     path: Path,
@@ -170,30 +192,51 @@ def accuracy_vs_actions(
     cis: dict[str, dict[str, list[list[float]]]] | None = None,
 ) -> None:
     """Accuracy after k actions for every policy, one panel per decision rule (two label-free, one
-    oracle); shaded: 95 % bootstrap intervals over episodes. The label-free rules use the new
-    views among the k actions (a refused or cut-off view adds nothing)."""
+    oracle); shaded: 95 % bootstrap intervals over episodes (the agent's only, so the panel
+    stays readable). The label-free rules use the new views among the k actions (a refused or
+    cut-off view adds nothing). Tied policies stay apart (:func:`policy_styles`); one legend
+    below the panels."""
     plt = _plt()
-    fig, axes = plt.subplots(1, 3, figsize=(12, 3.6), sharey=True)
+    fig, axes = plt.subplots(1, 3, figsize=(12, 4.4), sharey=True)
     styles = {
         "fused": "fused probabilities (label-free)",
         "most_confident": "most confident view (label-free)",
         "oracle_best": "best pose by C_diff (oracle: uses the label)",
     }
+    looks = policy_styles(list(curves))
+    handles: list[Any] = []
     for ax, (rule, label) in zip(axes, styles.items(), strict=True):
+        handles = []
         for policy, c in curves.items():
+            look = looks[policy]
+            x = np.arange(len(c[rule])) + look["offset"]
             (line,) = ax.plot(
-                range(len(c[rule])), [100 * v for v in c[rule]], marker="o", ms=3, label=policy
+                x,
+                [100 * v for v in c[rule]],
+                color=look["color"],
+                marker=look["marker"],
+                ls=look["ls"],
+                lw=look["lw"],
+                ms=4,
+                label=policy,
             )
+            handles.append(line)
             ci = (cis or {}).get(policy, {}).get(rule)
-            if ci:
+            if ci and policy == "agent":
                 lo, hi = np.array(ci, dtype=float).T
-                ax.fill_between(
-                    range(len(lo)), 100 * lo, 100 * hi, color=line.get_color(), alpha=0.12
-                )
+                ax.fill_between(x, 100 * lo, 100 * hi, color=look["color"], alpha=0.15)
         ax.set_title(label, fontsize=9)
         ax.set_xlabel("actions after the start view (k)")
         ax.grid(alpha=0.3)
     axes[0].set_ylabel("accuracy (%)")
-    axes[-1].legend(fontsize=7)
+    fig.legend(
+        handles,
+        [h.get_label() for h in handles],
+        loc="lower center",
+        ncol=min(len(handles), 6),
+        fontsize=8,
+        frameon=False,
+    )
     fig.suptitle(title, fontsize=10)
+    fig.subplots_adjust(bottom=0.28, top=0.86, wspace=0.08)
     _save(fig, path)
