@@ -497,3 +497,35 @@ def test_tied_policies_stay_apart_in_the_accuracy_figure(tmp_path):
     path = tmp_path / "acc.png"
     plots.accuracy_vs_actions({p: tied for p in names}, path, "tied")
     assert path.stat().st_size > 1000
+
+
+def test_a_video_frame_says_the_step_and_marks_a_refused_one(fake_classifier):
+    from nbv.env.frame import REFUSED
+
+    env = NextBestViewEnv(
+        load_config("tiny", ["scene.mode=robot"]),
+        classifier=fake_classifier,
+        render_mode="rgb_array",
+        render_size=200,
+    )
+    try:
+        env.reset(seed=0)
+        before = env.render()
+        rng = np.random.default_rng(3)
+        seen = {True: 0, False: 0}
+        for _ in range(40):
+            _, _, _, truncated, info = env.step(rng.uniform(-1, 1, 7))
+            frame = env.render()
+            assert frame.shape == (200, 200, 3)
+            # the caption changes with the step: never the frame before, even when refused
+            assert not np.array_equal(frame, before)
+            border = frame[1, 100].tolist() == list(REFUSED)
+            assert border == info["refused"]
+            seen[info["refused"]] += 1
+            before = frame
+            if truncated:
+                env.reset()
+                before = env.render()
+        assert seen[True] and seen[False]
+    finally:
+        env.close()

@@ -232,6 +232,7 @@ class NextBestViewEnv(gym.Env):
         self._pending = ""  # "reset" / "step" between begin_* and end_*
         self._needs_probs = False  # begin_step returned a view to classify
         self._clipped = 0
+        self._last_reward = 0.0
         self._new_view = False  # the last classified image was a new view (fused)
         self._fused_poses: list[np.ndarray] = []  # where the fused views were seen from
         # this step executes a look-ahead: the probabilities of its view are known already
@@ -645,6 +646,7 @@ class NextBestViewEnv(gym.Env):
             e.confidence_threshold > 0 and self._probs[self._object] >= e.confidence_threshold
         )
         truncated = self._steps >= e.steps_per_episode
+        self._last_reward = reward  # shown in render()'s caption
         info = self._get_info()
         info["reward_terms"] = terms
         info["action_clipped"] = self._clipped
@@ -658,14 +660,33 @@ class NextBestViewEnv(gym.Env):
     def render(self) -> np.ndarray | None:  # type: ignore[override]
         """``render_mode="rgb_array"``: a ``render_size`` frame of the camera's whole field
         (arm and object, whatever ``scene.camera.view``), with the classifier's view as an inset
-        (top left) and its probabilities as bars along the bottom (the predicted class dark,
-        the true one green). ``render_mode=None``: nothing (None), as gymnasium has it."""
+        (top left), its probabilities as bars along the bottom (the predicted class dark, the
+        true one green; with each class's short name and its % from 160 px), a caption (step,
+        reward, the view's and the fused decision, the true class, whether it was a new view)
+        and a refused step marked by a red border. ``render_mode=None``: nothing (None), as
+        gymnasium has it."""
         if self.render_mode is None or self._view is None:
             return None
         from nbv.env.frame import compose_frame
 
         scene = self.scene.camera.render_field(self.render_size)
-        return compose_frame(scene, self._view.image, self._probs, self._object)
+        names = self.scene.object_set.names
+        predicted = int(np.argmax(self._probs))
+        fused = int(np.argmax(self._fused))
+        caption = "\n".join(
+            [
+                f"step {self._steps}/{self.cfg.env.steps_per_episode}"
+                + (f"  reward {self._last_reward:+.2f}" if self._steps else "  (start view)"),
+                f"view: {names[predicted]} {self._probs[predicted]:.2f}",
+                f"fused: {names[fused]} {self._fused[fused]:.2f}",
+                f"true: {names[self._object]}",
+                "new view" if self._new_view else "no new view",
+            ]
+        )
+        refused = self._steps > 0 and not self._moved(self._view.pose)
+        return compose_frame(
+            scene, self._view.image, self._probs, self._object, names, caption, refused
+        )
 
     def close(self) -> None:
         self.scene.close()
