@@ -171,6 +171,43 @@ def test_agent_evaluation_and_report(tiny_run: Path, capsys):
         ]
     assert deployable_starts == starts["agent"]
     summary = json.loads((tiny_run / "eval" / "agent4-deployable" / "summary.json").read_text())
+    # every policy's metrics recomputed here from its steps.csv, by another implementation:
+    # per episode the product of the new views' probabilities after k actions, the most
+    # confident new view, the new views and the refused actions
+    for policy in summary["policies"]:
+        folder = tiny_run / "eval" / "agent4-deployable" / policy
+        with (folder / "steps.csv").open() as fh:
+            table = list(csv.DictReader(fh))
+        metrics = json.loads((folder / "metrics.json").read_text())
+        episodes: dict[tuple[str, str], list[dict[str, str]]] = {}
+        for r in table:
+            episodes.setdefault((r["object"], r["episode"]), []).append(r)
+        fused_ok = [0] * 4
+        confident_ok = [0] * 4
+        new_views = refused = actions = 0
+        for rows in episodes.values():
+            rows.sort(key=lambda r: int(r["step"]))
+            log_p = np.zeros(3)
+            best = (-1.0, -1)
+            for r in rows:
+                k = int(r["step"])
+                probs = np.array([float(r[f"p{c}"]) for c in range(3)])
+                if r["new_view"] == "True":
+                    new_views += 1
+                    log_p += np.log(np.clip(probs, 1e-12, 1.0))
+                    if probs.max() > best[0]:
+                        best = (probs.max(), int(np.argmax(probs)))
+                if k > 0:
+                    actions += 1
+                    refused += r["reachable"] == "False"
+                fused_ok[k] += int(np.argmax(log_p)) == int(r["true_class"])
+                confident_ok[k] += best[1] == int(r["true_class"])
+        n = len(episodes)
+        acc = metrics["accuracy_vs_actions"]
+        assert acc["fused"] == pytest.approx([v / n for v in fused_ok]), policy
+        assert acc["most_confident"] == pytest.approx([v / n for v in confident_ok]), policy
+        assert metrics["new_views_per_episode"] == pytest.approx(new_views / n)
+        assert metrics["refused_actions"] == pytest.approx(refused / actions)
     # the tiny classifier's outputs depend on the view: the policies see different things
     assert len({round(h["cdiff"]["best"], 6) for h in summary["policies"].values()}) >= 5
     assert summary["policies"]["agent"]["deployable"]
