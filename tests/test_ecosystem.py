@@ -189,7 +189,7 @@ def test_the_zoo_hyperparameters_are_the_papers():
 
 @pytest.mark.slow
 def test_rl_zoo3_trains_and_evaluates_with_the_documented_command(tiny_run: Path, tmp_path: Path):
-    """docs/ENV.md's command, shortened: the env's arguments on the command line reach both the
+    """docs/ENV.md's commands (train, enjoy, record_video), shortened: the env's arguments on the command line reach both the
     training and the evaluation env (in the yaml only, rl-zoo3 2.9 drops them for evaluation)."""
     import subprocess
     import sys
@@ -206,6 +206,37 @@ def test_rl_zoo3_trains_and_evaluates_with_the_documented_command(tiny_run: Path
     assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
     assert list((tmp_path / "zoo").rglob("*.zip"))
     assert list((tmp_path / "zoo").rglob("evaluations.npz"))  # the evaluation env was built
+    # docs/ENV.md's enjoy and record_video commands on that agent
+    kwargs = ("--env-kwargs", f"run:'{tiny_run}'", "overrides:['env.observation=deployable']")
+    common = ("--algo", "sac", "--env", ENV_ID, "-f", str(tmp_path / "zoo"), "--exp-id", "1")
+    enjoy = [
+        *(sys.executable, "-m", "rl_zoo3.enjoy", *common, "--gym-packages", "nbv.env"),
+        *("-n", "12", "--no-render", *kwargs),
+    ]
+    out = subprocess.run(enjoy, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
+    assert "Mean reward" in out.stdout
+    pytest.importorskip("moviepy")
+    video = [
+        *(sys.executable, "-m", "nbv.zoo", "record_video", *common, "-n", "12"),
+        *("-o", str(tmp_path / "video"), *kwargs, "render_size:160"),
+    ]
+    out = subprocess.run(video, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
+    assert list((tmp_path / "video").glob("*.mp4"))
+
+
+def test_nbv_zoo_names_its_scripts():
+    """``python -m nbv.zoo`` runs rl-zoo3's scripts with the env registered (record_video has
+    no --gym-packages); without a script it says which it runs."""
+    import subprocess
+    import sys
+
+    out = subprocess.run(
+        [sys.executable, "-m", "nbv.zoo"], capture_output=True, text=True, timeout=120
+    )
+    assert out.returncode == 2
+    assert "usage: python -m nbv.zoo {train,enjoy,record_video}" in out.stderr
 
 
 @pytest.mark.slow
