@@ -671,3 +671,19 @@ def test_damaged_evaluation_files_are_rebuilt_by_rerunning(tiny_run: Path, tmp_p
     assert "[eval agent4/sweep] its metrics.json is damaged: evaluating again" in out
     assert "[eval agent4/start_only]" not in out  # intact: reused
     assert steps.read_bytes() == good_steps and metrics.read_bytes() == good_metrics
+
+
+def test_a_damaged_validation_csv_is_named_not_drawn(tiny_run: Path, tmp_path: Path, capsys):
+    """validation.csv cut short after training: the report drew a shorter curve from it. Now
+    training.json records its SHA-256 and the report names the file and what to do."""
+    run = _agent_run(tiny_run, tmp_path)
+    validation = run / "agents" / "agent4" / "validation.csv"
+    good = validation.read_bytes()
+    validation.write_bytes(good[: len(good) // 2])
+    assert main(["report", "--run", str(run)]) == 2
+    err = capsys.readouterr().err
+    assert "validation.csv" in err and "does not match the SHA-256 in training.json" in err
+    assert "nbv agent train --agent agent4" in err and len(err.strip().splitlines()) == 1
+    validation.write_bytes(good)  # restored: drawn again
+    assert main(["report", "--run", str(run)]) == 0
+    assert (run / "agents" / "validation.png").exists()

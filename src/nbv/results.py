@@ -145,6 +145,7 @@ class TrainingSummary(JsonRecord):
     select_by: str = "cdiff"  # what picked best_model.zip (agent.select_by, resolved)
     best_validation_fused_cdiff: float | None = None  # the best model's, and the last row's,
     final_validation_fused_cdiff: float | None = None  # fused decision's C_diff
+    validation_sha256: str | None = None  # validation.csv's at the end (checked by the report)
 
 
 @dataclass(frozen=True)

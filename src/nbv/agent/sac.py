@@ -254,6 +254,7 @@ def train(
         n_envs=a.n_envs,
         vec_env=vec_env_kind(cfg) if a.n_envs > 1 or a.overlap else "single",
         overlap=a.overlap,
+        validation_sha256=file_sha256(files.validation),
     )
     summary.to_json(files.training)
     return summary

@@ -97,6 +97,24 @@ def class_style(k: int) -> tuple[Any, str]:
     return matplotlib.colormaps["tab10"](k % 10), _MARKERS[(k // 10) % len(_MARKERS)]
 
 
+def _check_validation(files: Any) -> None:
+    """A finished agent's validation.csv must be the one its training.json recorded (a file cut
+    short was drawn as a shorter curve)."""
+    from nbv.errors import DataError
+    from nbv.io import file_sha256
+    from nbv.results import TrainingSummary
+
+    if not files.training.exists():
+        return
+    recorded = TrainingSummary.load(files.training).validation_sha256
+    if recorded is not None and file_sha256(files.validation) != recorded:
+        raise DataError(
+            f"{str(files.validation)!r} does not match the SHA-256 in training.json (damaged); "
+            f"restore it, or delete {str(files.dir)!r} and run `nbv agent train --agent "
+            f"{files.dir.name} --run {files.dir.parent.parent}` to train the agent again"
+        )
+
+
 def validation_curves(run: Path) -> Path | None:
     """Validation mean confidence difference vs training steps for every agent of a run (as the
     paper's figure), shaded one standard error over the validation objects, with each agent's
@@ -117,6 +135,7 @@ def validation_curves(run: Path) -> Path | None:
     references = 0
     metrics = set()
     for files in agents:
+        _check_validation(files)
         with files.validation.open() as fh:
             rows = list(csv.DictReader(fh))
         # each agent's curve is the number that picks its best model (agent.select_by)
