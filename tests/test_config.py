@@ -227,10 +227,14 @@ def test_long_stream_names_that_share_16_bytes_are_two_streams():
     a = make_rng(0, "validation_starts_robot").integers(2**62)
     b = make_rng(0, "validation_starts_objects").integers(2**62)
     assert a != b
-    # a name of up to 16 bytes keeps its stream (every name in use is that short)
+    # a name of up to 16 bytes keeps its stream: the validation starts of every run folder made
+    # before are drawn again the same (the first number of seed 0's stream, as it always was)
+    assert make_rng(0, "validation").integers(2**31) == 820537845
+    # the names in use are distinct streams (a short name's word depends on its first 8 bytes)
     from nbv.seeding import _word
 
-    assert _word("validation") == int.from_bytes(b"validation".ljust(16, b"\0"), "little") % 2**63
+    names = ("validation", "fixed_tour", "split", "poses")
+    assert len({_word(n) for n in names}) == len(names)
 
 
 def test_an_agent_name_with_another_suffix_names_the_agent(tmp_path: Path):

@@ -11,6 +11,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -167,6 +168,70 @@ def test_a_crafted_agent_zip_runs_no_code(tiny_run: Path, tmp_path: Path, capsys
     assert "model.zip" in proc.stderr and "never saves" in proc.stderr
     assert "Traceback" not in proc.stderr
     assert not marker.exists()
+
+
+def _rewrite_zip(path: Path, change: Any) -> None:
+    import zipfile
+
+    with zipfile.ZipFile(path) as z:
+        entries = {name: z.read(name) for name in z.namelist()}
+    change(entries)
+    with zipfile.ZipFile(path, "w") as z:
+        for name, raw in entries.items():
+            z.writestr(name, raw)
+
+
+def test_a_crafted_agent_zip_cannot_import_or_reach_anything_either(
+    tiny_run: Path, tmp_path: Path, monkeypatch, capsys
+):
+    """Plain JSON can do harm too: SB3's load puts every key of ``data`` on the model and
+    builds an ``env`` key with gym.make, which imports the module an id names; and it follows
+    every name in pytorch_variables.pth as an attribute path. Each is refused in one line."""
+    import io
+
+    import torch
+
+    run = _agent_run(tiny_run, tmp_path)
+    best = run / "agents" / "agent4" / "best_model.zip"
+    good = best.read_bytes()
+    marker = tmp_path / "imported"
+    (tmp_path / "mods").mkdir()
+    (tmp_path / "mods" / "nbv_planted.py").write_text(f"open({str(marker)!r}, 'w').close()\n")
+    monkeypatch.syspath_prepend(str(tmp_path / "mods"))
+
+    def env_key(entries: dict[str, bytes]) -> None:
+        data = json.loads(entries["data"])
+        data["env"] = "nbv_planted:X-v0"
+        entries["data"] = json.dumps(data).encode()
+
+    def variables(entries: dict[str, bytes]) -> None:
+        buf = io.BytesIO()
+        torch.save({"policy.actor.mu.weight": torch.zeros(1)}, buf)
+        entries["pytorch_variables.pth"] = buf.getvalue()
+
+    def entry(entries: dict[str, bytes]) -> None:
+        entries["extra.pth"] = b"x"
+
+    def object_in_plain(entries: dict[str, bytes]) -> None:
+        data = json.loads(entries["data"])
+        data["replay_buffer_kwargs"] = {"x": {":serialized:": "gAR9lC4="}}
+        entries["data"] = json.dumps(data).encode()
+
+    for change, says in (
+        (env_key, "holds the key 'env'"),
+        (variables, "pytorch_variables.pth names 'policy.actor.mu.weight'"),
+        (entry, "holds the entry 'extra.pth'"),
+        (object_in_plain, "value 'replay_buffer_kwargs' is not plain data"),
+    ):
+        best.write_bytes(good)
+        _rewrite_zip(best, change)
+        capsys.readouterr()
+        assert main(["evaluate", "--agent", "agent4", "--run", str(run)]) == 2
+        err = capsys.readouterr().err
+        assert says in err and "never saves" in err and len(err.strip().splitlines()) == 1
+        assert not marker.exists()
+    best.write_bytes(good)
+    assert main(["evaluate", "--agent", "agent4", "--run", str(run)]) == 0
 
 
 def test_damaged_checkpoint_files_are_one_line_errors(tiny_run: Path, tmp_path: Path, capsys):
@@ -687,3 +752,34 @@ def test_a_damaged_validation_csv_is_named_not_drawn(tiny_run: Path, tmp_path: P
     validation.write_bytes(good)  # restored: drawn again
     assert main(["report", "--run", str(run)]) == 0
     assert (run / "agents" / "validation.png").exists()
+
+
+@pytest.mark.parametrize("killed_at", [1, 2, 3])
+def test_a_kill_between_a_checkpoint_and_its_record_leaves_one_that_loads(
+    tmp_path: Path, monkeypatch, killed_at: int
+):
+    """save() writes the record (new and old hash), the checkpoint, the record (new hash): a
+    kill before any of the three leaves a checkpoint its record accepts (last.pt could not be
+    restored from anything, so a refused one meant training again)."""
+    import torch
+
+    import nbv.classifier.checkpoint as ckpt
+
+    path = tmp_path / "last.pt"
+    ckpt.save(path, {"format": "x", "w": torch.zeros(2)})
+    real = ckpt.atomic_open
+    calls = []
+
+    def killed(p):  # type: ignore[no-untyped-def]
+        calls.append(p)
+        if len(calls) == killed_at:
+            raise KeyboardInterrupt
+        return real(p)
+
+    monkeypatch.setattr(ckpt, "atomic_open", killed)
+    with pytest.raises(KeyboardInterrupt):
+        ckpt.save(path, {"format": "x", "w": torch.ones(2)})
+    monkeypatch.undo()
+    ckpt._verify(path)  # the old or the new checkpoint, accepted either way
+    w = torch.load(path, weights_only=True)["w"]
+    assert torch.equal(w, torch.ones(2) if killed_at == 3 else torch.zeros(2))

@@ -557,13 +557,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return int(args.handler(args) or 0)
     except OSError as exc:  # a full disk, a read-only folder, a path through a file, ...
-        from nbv.io import STORAGE_ERRNOS
+        from nbv.io import StorageError
 
         where = f"{exc.filename}: " if exc.filename else ""
         advice = (
             " (nothing torn was left: free space or make the folder writable, then run the "
             "same command again; it resumes)"
-            if exc.errno in STORAGE_ERRNOS
+            if isinstance(exc, StorageError)
             else ""
         )
         print(f"nbv: error: {where}{exc.strerror or exc}{advice}", file=sys.stderr)

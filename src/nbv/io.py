@@ -31,18 +31,25 @@ _FILE_MODE = _file_mode()
 STORAGE_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM, errno.EFBIG)
 
 
+class StorageError(OSError):
+    """The storage failed while one of nbv's atomic writers wrote ``filename`` (a full disk, a
+    read-only or forbidden folder): nothing torn is left, and the same command resumes."""
+
+
 def storage_error(exc: BaseException, path: Path) -> OSError | None:
-    """``exc`` as an ``OSError`` naming ``path`` when the storage failed while writing it (None:
+    """``exc`` as a :class:`StorageError` naming ``path`` when the storage failed while writing it (None:
     another error). Libraries that write themselves report a full disk their own way (torch:
     ``RuntimeError: [enforce fail at inline_container.cc] ... file write failed``): such an
     error while the disk has no space left is a full disk too."""
+    if isinstance(exc, StorageError):  # a nested writer's: it names its own file
+        return exc
     if isinstance(exc, OSError) and exc.errno in STORAGE_ERRNOS:
-        return OSError(exc.errno, exc.strerror or os.strerror(exc.errno), str(path))
+        return StorageError(exc.errno, exc.strerror or os.strerror(exc.errno), str(path))
     if isinstance(exc, (OSError, RuntimeError)) and "write failed" in str(exc):
         with suppress(OSError):
             st = os.statvfs(path.parent)
             if st.f_bavail * st.f_frsize < 1 << 20:
-                return OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
+                return StorageError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
     return None
 
 

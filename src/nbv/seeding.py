@@ -15,9 +15,10 @@ def make_rng(seed: int, *stream: int | str) -> np.random.Generator:
 def _word(s: int | str) -> int:
     if isinstance(s, int):
         return s
-    # stable across processes (unlike hash()); a name of up to 16 bytes is its bytes (the
-    # streams of every name in use), a longer one its SHA-256, so two long names that share
-    # their first 16 bytes are two streams, not one
+    # stable across processes (unlike hash()). A name of up to 16 bytes keeps the word it always
+    # had, which depends on its first 8 bytes only (the % 2**63): the names in use differ there
+    # (tests/test_config.py checks them). A longer name is its SHA-256, so two long names that
+    # share a prefix are two streams, not one
     data = s.encode()
     if len(data) > 16:
         import hashlib

@@ -56,6 +56,88 @@ ALLOWED = frozenset(
 )
 
 
+#: the entries of an SB3 SAC zip, and the top-level keys of its ``data`` (what ``SAC.save``
+#: writes for nbv's agents): anything else is refused, since SB3's ``load`` puts every key of
+#: ``data`` on the model (an ``env`` key would be built with ``gym.make``, which imports the
+#: module an id names) and follows every name of ``pytorch_variables.pth`` as an attribute path
+ENTRIES = frozenset(
+    {
+        "data",
+        "policy.pth",
+        "actor.optimizer.pth",
+        "critic.optimizer.pth",
+        "ent_coef_optimizer.pth",
+        "pytorch_variables.pth",
+        "_stable_baselines3_version",
+        "system_info.txt",
+    }
+)
+PICKLED_KEYS = frozenset(
+    {
+        "policy_class",
+        "policy_kwargs",
+        "_last_obs",
+        "_last_episode_starts",
+        "_last_original_obs",
+        "ep_info_buffer",
+        "ep_success_buffer",
+        "observation_space",
+        "action_space",
+        "replay_buffer_class",
+        "train_freq",
+        "lr_schedule",
+    }
+)
+PLAIN_KEYS = frozenset(
+    {
+        "verbose",
+        "num_timesteps",
+        "_total_timesteps",
+        "_num_timesteps_at_start",
+        "seed",
+        "action_noise",
+        "start_time",
+        "learning_rate",
+        "tensorboard_log",
+        "_episode_num",
+        "use_sde",
+        "sde_sample_freq",
+        "_current_progress_remaining",
+        "_stats_window_size",
+        "_n_updates",
+        "n_envs",
+        "buffer_size",
+        "batch_size",
+        "learning_starts",
+        "tau",
+        "gamma",
+        "gradient_steps",
+        "optimize_memory_usage",
+        "replay_buffer_kwargs",
+        "n_steps",
+        "use_sde_at_warmup",
+        "target_entropy",
+        "ent_coef",
+        "target_update_interval",
+        "batch_norm_stats",
+        "batch_norm_stats_target",
+    }
+)
+#: what pytorch_variables.pth may hold (SAC's entropy coefficient, learned or fixed)
+VARIABLES = frozenset({"log_ent_coef", "ent_coef_tensor"})
+
+
+def _plain(value: Any) -> bool:
+    """JSON scalars, and lists / mappings of them (no object SB3 would build)."""
+    if value is None or isinstance(value, (bool, int, float, str)):
+        return True
+    if isinstance(value, list):
+        return all(_plain(v) for v in value)
+    if isinstance(value, dict):
+        return ":serialized:" not in value and all(_plain(v) for v in value.values())
+    return False
+
+
 class _Refused(Exception):
     pass
 
@@ -72,28 +154,55 @@ def safe_custom_objects(path: Path | str, advice: str = "delete it and rerun") -
     to ``SAC.load(..., custom_objects=...)`` (then SB3 unpickles nothing). Anything else, or a
     file that is not such a zip, is a one-line :class:`DataError` naming the file (and the
     value), ending in ``advice`` (what to delete and rerun)."""
+    import torch
+
     path = Path(path)
     try:
         with zipfile.ZipFile(path) as archive:
+            names = archive.namelist()
             data = json.loads(archive.read("data"))
-        if not isinstance(data, dict):
+            variables = (
+                torch.load(
+                    io.BytesIO(archive.read("pytorch_variables.pth")),
+                    map_location="cpu",
+                    weights_only=True,
+                )
+                if "pytorch_variables.pth" in names
+                else {}
+            )
+        if not isinstance(data, dict) or not isinstance(variables, dict):
             raise ValueError("data is not a mapping")
-    except (OSError, KeyError, ValueError, zipfile.BadZipFile) as exc:
+    except (OSError, KeyError, ValueError, RuntimeError, zipfile.BadZipFile) as exc:
         raise DataError(
             f"agent checkpoint {str(path)!r} cannot be loaded ({type(exc).__name__}); {advice}"
         ) from None
+
+    def refuse(what: str) -> DataError:
+        return DataError(
+            f"agent checkpoint {str(path)!r}: {what}, which nbv never saves in an agent (it "
+            f"could run code or change the agent), so it was not loaded; {advice}"
+        )
+
+    for name in names:
+        if name not in ENTRIES:
+            raise refuse(f"it holds the entry {name!r}")
+    for name in variables:
+        if name not in VARIABLES:
+            raise refuse(f"its pytorch_variables.pth names {name!r}")
+    for key, value in data.items():
+        if key in PLAIN_KEYS and not _plain(value):
+            raise refuse(f"its value {key!r} is not plain data")
+        if key not in PLAIN_KEYS | PICKLED_KEYS:
+            raise refuse(f"it holds the key {key!r}")
     out: dict[str, Any] = {}
     for key, value in data.items():
-        if not (isinstance(value, dict) and ":serialized:" in value):
+        if key not in PICKLED_KEYS or not (isinstance(value, dict) and ":serialized:" in value):
             continue
         try:
             raw = base64.b64decode(value[":serialized:"])
             out[key] = _RestrictedUnpickler(io.BytesIO(raw)).load()
         except _Refused as exc:
-            raise DataError(
-                f"agent checkpoint {str(path)!r}: its value {key!r} needs {exc}, which nbv "
-                f"never saves in an agent (it could run code), so it was not loaded; {advice}"
-            ) from None
+            raise refuse(f"its value {key!r} needs {exc}") from None
         except Exception as exc:
             raise DataError(
                 f"agent checkpoint {str(path)!r} cannot be loaded (its value {key!r} is "
@@ -109,9 +218,10 @@ _ADDRESS = re.compile(r" at 0x[0-9a-f]+")
 def save_model_zip(model: Any, path: Path | str) -> None:
     """``model.save`` atomically, then made reproducible: SB3 writes the readable copies of its
     pickled values with memory addresses in them, the wall-clock start of ``learn()``, each
-    episode's elapsed time, and stamps some entries with the time, so two identical runs made
+    episode's elapsed time, the step its ``learn()`` call began at (a resumed run's differs;
+    used for the fps log only), and stamps some entries with the time, so two identical runs made
     different files (and ``agent_sha256`` in metrics.json differed). The addresses are dropped
-    (SB3 reads only the pickled part of those values), the times saved as 0 and every entry is
+    (SB3 reads only the pickled part of those values), the times and that step saved as 0, every entry
     dated 1980-01-01, as SB3 already dates the weights. (The run folder's path, in
     ``tensorboard_log``, stays: the same run in another folder is another file.)"""
     from nbv.io import atomic_save_with
@@ -120,15 +230,18 @@ def save_model_zip(model: Any, path: Path | str) -> None:
         # the wall clock: when learn() started (reset by every learn()) and each episode's
         # elapsed time in the Monitor's records (logged nowhere); saved as 0
         started, episodes = model.start_time, model.ep_info_buffer
-        model.start_time = 0
-        if episodes is not None:
-            model.ep_info_buffer = deque(
-                ({**e, "t": 0.0} if "t" in e else e for e in episodes), maxlen=episodes.maxlen
-            )
+        at_start = model._num_timesteps_at_start  # where this learn() began: a resume's N
         try:
+            model.start_time = 0
+            model._num_timesteps_at_start = 0
+            if episodes is not None:
+                model.ep_info_buffer = deque(
+                    ({**e, "t": 0.0} if "t" in e else e for e in episodes), maxlen=episodes.maxlen
+                )
             model.save(tmp)
         finally:
             model.start_time, model.ep_info_buffer = started, episodes
+            model._num_timesteps_at_start = at_start
         with zipfile.ZipFile(tmp) as z:
             entries = [(info, z.read(info.filename)) for info in z.infolist()]
         with zipfile.ZipFile(tmp, "w") as z:

@@ -59,16 +59,26 @@ def _verify(path: Path) -> None:
     record = hash_record(path)
     if not record.exists():
         return
-    try:
-        recorded = record.read_text(encoding="ascii").split()[0]
-    except (OSError, UnicodeDecodeError, IndexError):
-        recorded = ""
-    if hashlib.sha256(path.read_bytes()).hexdigest() != recorded:
+    if hashlib.sha256(path.read_bytes()).hexdigest() not in _recorded(record):
+        again = (
+            "the model is trained again from its first epoch"
+            if path.name == "last.pt"
+            else "it is restored from last.pt, or trained again"
+        )
         raise DataError(
             f"classifier checkpoint {str(path)!r} does not match the SHA-256 recorded when it "
             f"was written ({record.name}): it is damaged; delete it and rerun `nbv classifier "
-            "train` (or `nbv reproduce`) on the run: it is restored from last.pt, or trained again"
+            f"train` (or `nbv reproduce`) on the run: {again}"
         )
+
+
+def _recorded(record: Path) -> set[str]:
+    """The hashes a record lists (one per line, ``sha256sum``'s format; none: unreadable)."""
+    try:
+        lines = record.read_text(encoding="ascii").splitlines()
+    except (OSError, UnicodeDecodeError):
+        return set()
+    return {line.split()[0] for line in lines if line.split()}
 
 
 def load_checkpoint(path: Path | str, map_location: str | torch.device = "cpu") -> dict[str, Any]:
@@ -141,18 +151,32 @@ def save(path: Path, payload: dict[str, Any]) -> None:
     """Atomically, with its SHA-256 in :func:`hash_record`. Through a file object: torch.save
     names the zip archive inside after a path it is given, which here would be the random
     temporary name, so equal payloads made different files (and their hashes, stored in
-    metrics.json, differed between identical runs). A crash between the two writes leaves a
-    record that does not match: the checkpoint is then refused and made again, never used."""
+    metrics.json, differed between identical runs). The record lists the new hash (beside the
+    old one) before the checkpoint is replaced, so a kill between the writes never leaves a
+    checkpoint that its record refuses."""
     import hashlib
     import io
 
     buffer = io.BytesIO()
     torch.save(payload, buffer)
     data = buffer.getvalue()
+    new = f"{hashlib.sha256(data).hexdigest()}  {path.name}\n"
+    record = hash_record(path)
+    # the record lists the new hash before the file changes, and the old one until it has
+    # (both during the swap): a kill between the writes leaves a file its record accepts
+    old = ""
+    if path.exists():
+        old = f"{hashlib.sha256(path.read_bytes()).hexdigest()}  {path.name}\n"
+    if old and old != new:
+        with atomic_open(record) as fh:
+            fh.write((new + old).encode("ascii"))
+    elif not path.exists():
+        with atomic_open(record) as fh:
+            fh.write(new.encode("ascii"))
     with atomic_open(path) as fh:
         fh.write(data)
-    with atomic_open(hash_record(path)) as fh:
-        fh.write(f"{hashlib.sha256(data).hexdigest()}  {path.name}\n".encode("ascii"))
+    with atomic_open(record) as fh:
+        fh.write(new.encode("ascii"))
 
 
 def check_resumable(
