@@ -409,6 +409,9 @@ def test_corrupt_checkpoint_is_a_data_error(squares: dict[str, np.ndarray], tmp_
     train_classifier(*args, dataclasses.replace(TINY, epochs=1), out, seed=0, log=lambda _: None)
     last = out / "last.pt"
     last.write_bytes(last.read_bytes()[:100])  # truncated mid-write by something other than us
+    with pytest.raises(DataError, match=r"last\.pt.*does not match the SHA-256.*delete it"):
+        Predictor.from_checkpoint(last)
+    (out / "last.pt.sha256").unlink()  # a checkpoint of an nbv before the records: still refused
     with pytest.raises(DataError, match=r"last\.pt.*truncated or corrupted.*delete it and rerun"):
         Predictor.from_checkpoint(last)
     with pytest.raises(DataError, match=r"last\.pt.*delete it and rerun"):

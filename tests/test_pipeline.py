@@ -294,6 +294,10 @@ def test_a_run_that_spells_c_diff_still_reports_and_evaluates(tiny_run: Path, tm
     changed = 0
     for f in [*(old / "eval").rglob("*.json"), *(old / "eval").rglob("steps.csv")]:
         text = f.read_text()
+        if f.name == "metrics.json":  # those runs predate the SHA-256 of steps.csv in them
+            data = json.loads(text)
+            data.pop("steps_sha256", None)
+            text = json.dumps(data, indent=2) + "\n"
         f.write_text(text.replace('"cdiff"', '"c_diff"').replace("cdiff,", "c_diff,"))
         changed += f.read_text() != text
     assert changed >= 3

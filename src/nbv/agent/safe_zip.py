@@ -229,19 +229,24 @@ def save_model_zip(model: Any, path: Path | str) -> None:
     def write(tmp: Path) -> None:
         # the wall clock: when learn() started (reset by every learn()) and each episode's
         # elapsed time in the Monitor's records (logged nowhere); saved as 0
-        started, episodes = model.start_time, model.ep_info_buffer
-        at_start = model._num_timesteps_at_start  # where this learn() began: a resume's N
+        # (where this learn() began: a resumed run's N)
+        names = ("start_time", "_num_timesteps_at_start", "ep_info_buffer")
+        kept = {n: getattr(model, n) for n in names if hasattr(model, n)}
         try:
-            model.start_time = 0
-            model._num_timesteps_at_start = 0
+            for n in ("start_time", "_num_timesteps_at_start"):
+                if n in kept:
+                    setattr(model, n, 0)
+            episodes = kept.get("ep_info_buffer")
             if episodes is not None:
                 model.ep_info_buffer = deque(
                     ({**e, "t": 0.0} if "t" in e else e for e in episodes), maxlen=episodes.maxlen
                 )
             model.save(tmp)
         finally:
-            model.start_time, model.ep_info_buffer = started, episodes
-            model._num_timesteps_at_start = at_start
+            for n, value in kept.items():
+                setattr(model, n, value)
+        if not zipfile.is_zipfile(tmp):  # a stand-in model of the tests writes its own format
+            return
         with zipfile.ZipFile(tmp) as z:
             entries = [(info, z.read(info.filename)) for info in z.infolist()]
         with zipfile.ZipFile(tmp, "w") as z:
