@@ -314,6 +314,8 @@ def evaluate_agent(cfg: ExperimentConfig, run: Path, agent: str) -> EvalSummary:
             inputs: dict[str, Any] = {"classifier_sha256": classifier_hash, "protocol": PROTOCOL}
             if policy_name == "agent":
                 inputs["agent_sha256"] = file_sha256(best)
+            if policy_name == "fixed_tour":
+                inputs["tour"] = _tour_inputs(acfg, env, classifier_hash)
             if files.metrics(policy_name).exists():
                 why = _reusable(files, policy_name, inputs)
                 if why is None:
@@ -442,6 +444,26 @@ def evaluate_agent(cfg: ExperimentConfig, run: Path, agent: str) -> EvalSummary:
     return summary
 
 
+#: the fixed tour's selection rule: 2 = a turn within the new-view angle of one chosen before
+#: adds nothing (tours of 1 were chosen without that)
+TOUR_RULE = 2
+
+
+def _tour_inputs(acfg: ExperimentConfig, env: Any, classifier_hash: str) -> dict[str, Any]:
+    """What a fixed tour is chosen from: it is chosen again (and evaluated again) when any
+    changes."""
+    e = acfg.eval
+    return {
+        "classifier_sha256": classifier_hash,
+        "protocol": PROTOCOL,
+        "rule": TOUR_RULE,
+        "steps": e.steps,
+        "tour_candidates": e.tour_candidates,
+        "seed": acfg.seed,
+        "new_view_min_rotation_deg": env.new_view_thresholds()[0],
+    }
+
+
 def _fixed_tour(
     acfg: ExperimentConfig, run: Path, name: str, env: Any, classifier_hash: str
 ) -> dict[str, Any]:
@@ -454,15 +476,7 @@ def _fixed_tour(
 
     files = RunLayout(run).evaluation(name)
     path = files.dir / "fixed_tour" / "tour.json"
-    e = acfg.eval
-    inputs = {
-        "classifier_sha256": classifier_hash,
-        "protocol": PROTOCOL,
-        "steps": e.steps,
-        "tour_candidates": e.tour_candidates,
-        "seed": acfg.seed,
-        "new_view_min_rotation_deg": env.new_view_thresholds()[0],
-    }
+    inputs = _tour_inputs(acfg, env, classifier_hash)
     if path.exists():
         stored = read_json(path, "fixed tour")
         if isinstance(stored, dict) and stored.get("inputs") == inputs:
