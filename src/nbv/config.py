@@ -367,6 +367,21 @@ class AgentConfig:
     device: str = _f("auto", "auto | cpu | cuda")
 
 
+#: The agent and the baselines of nbv.policies (a test keeps the two lists equal).
+EVAL_POLICIES = (
+    "agent",
+    "start_only",
+    "random",
+    "sweep",
+    "fixed_tour",
+    "random_blind",
+    "sweep_blind",
+    "greedy",
+    "greedy_fused",
+    "oracle",
+)
+
+
 @dataclass(frozen=True)
 class EvalConfig:
     """Evaluation of policies and baselines on the same saved start poses."""
@@ -375,21 +390,7 @@ class EvalConfig:
         paper.EVAL_EPISODES_PER_OBJECT, "random start poses per object", lo=1, hi=100_000
     )
     steps: int = _f(10, "actions per episode", lo=1)
-    policies: tuple[str, ...] = _f(
-        (
-            "agent",
-            "start_only",
-            "random",
-            "sweep",
-            "fixed_tour",
-            "random_blind",
-            "sweep_blind",
-            "greedy",
-            "greedy_fused",
-            "oracle",
-        ),
-        "policies and baselines (nbv.policies)",
-    )
+    policies: tuple[str, ...] = _f(EVAL_POLICIES, "policies and baselines (nbv.policies)")
     greedy_candidates: int = _f(8, "greedy look-ahead / oracle: candidate poses per step (K)", lo=1)
     reach_tries: int = _f(
         20,
@@ -847,20 +848,6 @@ def selection_metric(cfg: ExperimentConfig) -> str:
         return cfg.agent.select_by
     return "fused_cdiff" if cfg.env.reward == "fused_gain" else "cdiff"
 
-
-#: The agent and the baselines of nbv.policies (a test keeps the two lists equal).
-EVAL_POLICIES = (
-    "agent",
-    "start_only",
-    "random",
-    "sweep",
-    "fixed_tour",
-    "random_blind",
-    "sweep_blind",
-    "greedy",
-    "greedy_fused",
-    "oracle",
-)
 
 AGENT_PRESETS = ("agent1", "agent2", "agent3", "agent4", "agent5")
 OBSERVATIONS = ("paper", "paper_code", "deployable")
