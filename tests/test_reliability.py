@@ -780,6 +780,6 @@ def test_a_kill_between_a_checkpoint_and_its_record_leaves_one_that_loads(
     with pytest.raises(KeyboardInterrupt):
         ckpt.save(path, {"format": "x", "w": torch.ones(2)})
     monkeypatch.undo()
-    ckpt._verify(path)  # the old or the new checkpoint, accepted either way
+    ckpt._verify(path, path.read_bytes())  # the old or the new checkpoint, accepted either way
     w = torch.load(path, weights_only=True)["w"]
     assert torch.equal(w, torch.ones(2) if killed_at == 3 else torch.zeros(2))

@@ -238,25 +238,25 @@ def train_agent(
     return summary
 
 
-def _reusable(files: Any, policy: str, inputs: dict[str, Any]) -> str | None:
-    """Why a policy's finished evaluation cannot be reused (None: it can): its metrics.json is
-    damaged, was computed from other checkpoints or another protocol, or its steps.csv (what
-    the metrics were computed from, hashed in them) is missing or damaged. Each is rebuilt by
-    evaluating again."""
+def _reusable(files: Any, policy: str, inputs: dict[str, Any]) -> tuple[dict[str, Any] | None, str]:
+    """A policy's finished evaluation, read once, if it can be reused, else None and why: its
+    metrics.json is damaged, was computed from other checkpoints or another protocol, or its
+    steps.csv (what the metrics were computed from, hashed in them) is missing or damaged.
+    Each is rebuilt by evaluating again."""
     from nbv.io import file_sha256
 
     try:
         done = load_policy_metrics(files.metrics(policy))
     except DataError:
-        return "its metrics.json is damaged"
+        return None, "its metrics.json is damaged"
     if done.get("inputs") != inputs:
-        return "the checkpoints or the evaluation protocol changed since"
+        return None, "the checkpoints or the evaluation protocol changed since"
     steps = files.steps(policy)
     if "steps_sha256" in done and (
         not steps.exists() or file_sha256(steps) != done["steps_sha256"]
     ):
-        return "its steps.csv is missing or damaged"
-    return None
+        return None, "its steps.csv is missing or damaged"
+    return done, ""
 
 
 def evaluation_starts_config(acfg: ExperimentConfig) -> ExperimentConfig:
@@ -317,9 +317,9 @@ def evaluate_agent(cfg: ExperimentConfig, run: Path, agent: str) -> EvalSummary:
             if policy_name == "fixed_tour":
                 inputs["tour"] = _tour_inputs(acfg, env, classifier_hash)
             if files.metrics(policy_name).exists():
-                why = _reusable(files, policy_name, inputs)
-                if why is None:
-                    results[policy_name] = load_policy_metrics(files.metrics(policy_name))
+                done, why = _reusable(files, policy_name, inputs)
+                if done is not None:
+                    results[policy_name] = done
                     continue
                 log(f"[eval {name}/{policy_name}] {why}: evaluating again")
             if policy_name == "agent":

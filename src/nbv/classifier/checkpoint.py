@@ -8,6 +8,8 @@ scheduler, the generators and a copy of the best epoch's payload, so training re
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import io
 import pickle
 import zipfile
 from pathlib import Path
@@ -50,16 +52,14 @@ def hash_record(path: Path | str) -> Path:
     return path.with_name(path.name + ".sha256")
 
 
-def _verify(path: Path) -> None:
+def _verify(path: Path, data: bytes) -> None:
     """A checkpoint whose bytes differ from the SHA-256 recorded when it was written is refused
     (weights with a few bytes changed still load, and would be used silently). A checkpoint
     without a record (written by an nbv before it) is read as before."""
-    import hashlib
-
     record = hash_record(path)
     if not record.exists():
         return
-    if hashlib.sha256(path.read_bytes()).hexdigest() not in _recorded(record):
+    if hashlib.sha256(data).hexdigest() not in _recorded(record):
         again = (
             "the model is trained again from its first epoch"
             if path.name == "last.pt"
@@ -87,9 +87,10 @@ def load_checkpoint(path: Path | str, map_location: str | torch.device = "cpu") 
     path = Path(path)
     if not path.is_file():
         raise DataError(f"classifier checkpoint {str(path)!r} does not exist")
-    _verify(path)
+    raw = path.read_bytes()  # read once: checked, then loaded
+    _verify(path, raw)
     try:
-        data = torch.load(path, map_location=map_location, weights_only=True)
+        data = torch.load(io.BytesIO(raw), map_location=map_location, weights_only=True)
     except (
         RuntimeError,
         EOFError,
@@ -154,9 +155,6 @@ def save(path: Path, payload: dict[str, Any]) -> None:
     metrics.json, differed between identical runs). The record lists the new hash (beside the
     old one) before the checkpoint is replaced, so a kill between the writes never leaves a
     checkpoint that its record refuses."""
-    import hashlib
-    import io
-
     buffer = io.BytesIO()
     torch.save(payload, buffer)
     data = buffer.getvalue()
@@ -165,14 +163,12 @@ def save(path: Path, payload: dict[str, Any]) -> None:
     # the record lists the new hash before the file changes, and the old one until it has
     # (both during the swap): a kill between the writes leaves a file its record accepts
     old = ""
-    if path.exists():
-        old = f"{hashlib.sha256(path.read_bytes()).hexdigest()}  {path.name}\n"
-    if old and old != new:
+    if path.exists():  # its hash is the record's (a file of an nbv before records: hashed)
+        hashes = _recorded(record) or {hashlib.sha256(path.read_bytes()).hexdigest()}
+        old = "".join(f"{h}  {path.name}\n" for h in sorted(hashes))
+    if old != new:
         with atomic_open(record) as fh:
             fh.write((new + old).encode("ascii"))
-    elif not path.exists():
-        with atomic_open(record) as fh:
-            fh.write(new.encode("ascii"))
     with atomic_open(path) as fh:
         fh.write(data)
     with atomic_open(record) as fh:

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import dataclasses
+import operator
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, NamedTuple, Protocol
@@ -395,14 +396,11 @@ class NextBestViewEnv(gym.Env):
         :meth:`new_view_thresholds`): a turn of a few degrees or a shift of a few millimetres
         is the same view, not a new one."""
         deg, metres = self.new_view_thresholds()
-        if self.cfg.env.new_view_min_rotation_deg == -1:  # the rule before: within, inclusive
-            return any(
-                np.linalg.norm(p[:3] - pose[:3]) <= metres
-                and quat_angle_deg(p[3:], pose[3:]) <= deg
-                for p in self._fused_poses
-            )
+        # the rule before the thresholds (-1): within the tolerances, inclusive
+        near = operator.le if self.cfg.env.new_view_min_rotation_deg == -1 else operator.lt
         return any(
-            np.linalg.norm(p[:3] - pose[:3]) < metres and quat_angle_deg(p[3:], pose[3:]) < deg
+            near(np.linalg.norm(p[:3] - pose[:3]), metres)
+            and near(quat_angle_deg(p[3:], pose[3:]), deg)
             for p in self._fused_poses
         )
 
