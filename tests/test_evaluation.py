@@ -174,6 +174,8 @@ def test_refused_steps_are_no_new_views_and_policies_differ(robot_env):
                 assert row["renders"] == prev["renders"] + 1
                 if row["new_view"]:
                     assert row["in_view"]
+            if name in ("random", "sweep"):  # each commanded pose was checked first
+                assert row["ik_checks"] >= row["step"]
     assert metrics["start_only"]["refused_actions"] == 0.0
     # the start pose again and again: re-rendered, but the same view, fused once
     assert metrics["start_only"]["new_views_per_episode"] == 1.0
@@ -317,3 +319,24 @@ def test_seed_table_gives_the_most_confident_view_and_the_refusals_over_the_seed
         f"1.4 [{1.4 - half:.1f}, {1.4 + half:.1f}] |"
     ) in lines
     assert "| a5 | agent | 3 | 0.0 [0.0, 0.0] | 2.0 [2.0, 2.0] |" in lines
+
+
+def test_the_seed_table_names_the_strongest_label_free_baseline_over_the_runs(tmp_path):
+    from nbv.evaluate.report import seed_table
+
+    runs = []
+    for seed, (tour, rand) in enumerate(((0.7, 0.6), (0.6, 0.65), (0.75, 0.6))):
+        runs.append(tmp_path / f"s{seed}")
+        curves = {"agent": 0.8, "fixed_tour": tour, "random": rand, "greedy": 0.95}
+        _fake_evaluation(
+            runs[-1],
+            {p: [0.5, final] for p, final in curves.items()},
+            {p: {"deployable": p != "greedy"} for p in curves},
+        )
+    lines = seed_table(runs)
+    # fixed_tour: mean 0.683 over the runs, random 0.617; greedy is higher but not label-free
+    assert lines[0].startswith("Each deployable agent minus its strongest label-free baseline")
+    table = lines[: lines.index("", 4)]
+    rows = [line for line in table if line.startswith("| a5 |")]
+    # +10, +20, +5 points: mean +11.7, the t-interval over 3 runs reaches below zero
+    assert rows == ["| a5 | fixed_tour | 3 | +10.0, +20.0, +5.0: +11.7 [-7.3, +30.6] |"]

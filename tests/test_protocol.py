@@ -166,31 +166,6 @@ def test_a_step_after_a_check_solves_only_what_was_not_checked(fake_classifier, 
         env.close()
 
 
-def test_ik_checked_baselines_refuse_nothing_and_blind_ones_do(fake_classifier):
-    env = _env(fake_classifier, "scene.mode=robot", "env.steps_per_episode=4")
-    try:
-        env.reset(seed=3)
-        objects, poses = [], []
-        for k in range(env.n_classes):
-            env.scene.set_object(k)
-            for _ in range(2):
-                objects.append(k)
-                poses.append(env.start_pose())
-        starts = {"object": np.array(objects), "pose": np.array(poses)}
-        refused = {}
-        for name in ("random", "sweep", "random_blind", "sweep_blind"):
-            rows = rollout(BASELINES[name](env, seed=0, steps=4), env, starts, 4, name)
-            taken = [r for r in rows if r["step"] > 0]
-            refused[name] = np.mean([not r["reachable"] for r in taken])
-            if name in ("random", "sweep"):
-                # each commanded pose was checked first: none refused
-                assert refused[name] == 0.0
-                assert all(r["ik_checks"] >= r["step"] for r in rows)
-        assert refused["random_blind"] > 0.2
-    finally:
-        env.close()
-
-
 def test_choose_tour_by_hand():
     """Two starts of classes 0 and 1, three turns. Turn 0 shows class 0 well and class 1 badly,
     turn 1 shows both fairly, turn 2 is never reachable (NaN)."""
@@ -389,47 +364,6 @@ def test_the_headline_compares_the_agent_with_the_strongest_label_free_baseline(
         "agent5-deployable beats fixed_tour, the strongest label-free baseline, after k = 1, 2, "
         "3 actions."
     )
-
-
-def test_the_seed_table_names_the_strongest_label_free_baseline_over_the_runs(tmp_path):
-    from nbv.evaluate.report import seed_table
-    from nbv.io import atomic_write_json
-    from nbv.results import EvalSummary
-    from nbv.run import RunLayout
-
-    runs = []
-    for seed, (tour, rand) in enumerate(((0.7, 0.6), (0.6, 0.65), (0.75, 0.6))):
-        run = tmp_path / f"s{seed}"
-        files = RunLayout(run).evaluation("a5")
-        curves = {"agent": 0.8, "fixed_tour": tour, "random": rand, "greedy": 0.95}
-        for policy, final in curves.items():
-            atomic_write_json(
-                files.metrics(policy),
-                {
-                    "accuracy_vs_actions": {"fused": [0.5, final]},
-                    "deployable": policy != "greedy",
-                },
-            )
-        EvalSummary(
-            agent="a5",
-            preset="tiny",
-            mode="robot",
-            classifier="robot_pre",
-            observation="deployable",
-            episodes_per_object=1,
-            steps=1,
-            greedy_candidates=2,
-            policies={p: {} for p in curves},
-            agent_minus_policy_fused={},
-        ).to_json(files.summary)
-        runs.append(run)
-    lines = seed_table(runs)
-    # fixed_tour: mean 0.683 over the runs, random 0.617; greedy is higher but not label-free
-    assert lines[0].startswith("Each deployable agent minus its strongest label-free baseline")
-    table = lines[: lines.index("", 4)]
-    rows = [line for line in table if line.startswith("| a5 |")]
-    # +10, +20, +5 points: mean +11.7, the t-interval over 3 runs reaches below zero
-    assert rows == ["| a5 | fixed_tour | 3 | +10.0, +20.0, +5.0: +11.7 [-7.3, +30.6] |"]
 
 
 def test_an_evaluation_of_the_blind_protocol_is_read_with_the_blind_names(tmp_path):
