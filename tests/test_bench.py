@@ -6,7 +6,7 @@ import json
 import math
 from pathlib import Path
 
-from nbv.bench.harness import run_bench, targets
+from nbv.bench.harness import run_bench, sbx_installed, targets
 from nbv.config import load_config
 
 
@@ -34,6 +34,17 @@ def test_bench_quick_mode_produces_every_figure(tmp_path: Path):
         "training_steps_per_s_robot_2env_subprocess",
         "training_steps_per_s_robot_2env_batched",
         "training_steps_per_s_robot_1env_overlapped",
+        "training_steps_per_s_robot_2env_overlapped",
+        *(
+            (
+                "sac_updates_per_s_sbx",
+                "training_steps_per_s_robot_1env_sbx",
+                "training_steps_per_s_robot_1env_overlapped_sbx",
+                "training_steps_per_s_robot_2env_overlapped_sbx",
+            )
+            if sbx_installed()
+            else ()
+        ),
         "classifier_training_images_per_s",
         "generation_images_per_s_1worker",
         "generation_images_per_s_2workers",
@@ -86,6 +97,25 @@ def test_targets_pass_and_fail_as_the_ratios_say():
     assert targets(r, cfg)["training_overlapped_over_serial"]["pass"]  # 1.52x
     r["training_steps_per_s_robot_1env_overlapped"] = 100.0
     assert targets(r, cfg)["training_overlapped_steps_per_s"]["pass"]  # the issue's 100
+    # issue 29: the fastest loop of all over the serial SB3 one, and its steps/s
+    r["training_steps_per_s_robot_1env_overlapped"] = 101.0
+    t = targets(r, cfg)
+    assert t["training_fastest_over_serial"]["loop"] == "1env_overlapped"
+    assert t["training_fastest_over_serial"]["value"] == 101.0 / 64.0
+    assert (
+        not t["training_fastest_over_serial"]["pass"]
+        and not t["training_fastest_steps_per_s"]["pass"]
+    )
+    assert "sbx_updates_over_sb3" not in t  # not measured without SBX
+    r |= {
+        "training_steps_per_s_robot_2env_overlapped_sbx": 320.0,
+        "sac_updates_per_s": 180.0,
+        "sac_updates_per_s_sbx": 540.0,
+    }
+    t = targets(r, cfg)
+    assert t["training_fastest_steps_per_s"]["loop"] == "2env_overlapped_sbx"
+    assert t["training_fastest_over_serial"]["pass"] and t["training_fastest_steps_per_s"]["pass"]
+    assert t["sbx_updates_over_sb3"]["value"] == 3.0 and t["sbx_updates_over_sb3"]["pass"]
 
 
 def test_agreement_target_is_about_the_inference_mode_in_use():

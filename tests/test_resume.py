@@ -12,6 +12,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 NBV = [sys.executable, "-m", "nbv.cli"]
@@ -106,25 +107,28 @@ def test_killed_classifier_training_resumes_to_identical_weights(reference: Path
 
 
 @pytest.mark.parametrize(
-    ("n_envs", "overlap"),
+    ("n_envs", "overlap", "backend"),
     [
-        (1, False),
-        pytest.param(1, True, id="overlapped"),
-        pytest.param(2, False, marks=pytest.mark.slow, id="2-subprocess-envs"),
+        (1, False, "sb3"),
+        pytest.param(1, True, "sb3", id="overlapped"),
+        pytest.param(1, False, "sbx", id="sbx"),
+        pytest.param(1, True, "sbx", id="sbx-overlapped"),
+        pytest.param(2, False, "sb3", marks=pytest.mark.slow, id="2-subprocess-envs"),
     ],
 )
 def test_killed_agent_training_resumes_bit_identically(
-    reference: Path, tmp_path: Path, n_envs: int, overlap: bool
+    reference: Path, tmp_path: Path, n_envs: int, overlap: bool, backend: str
 ):
     """Killed after a checkpoint and run again, an agent ends where an uninterrupted one does:
     the same validation numbers to the last digit and the same weights (also with
-    ``agent.overlap``, whose deferred update a checkpoint runs first)."""
+    ``agent.overlap``, whose deferred update a checkpoint runs first, and with SBX's SAC)."""
     import json
     import shutil
 
-    import torch
     import yaml
 
+    if backend == "sbx":
+        pytest.importorskip("sbx")
     runs = {}
     for kind in ("whole", "killed"):
         run = runs[kind] = tmp_path / kind
@@ -133,6 +137,7 @@ def test_killed_agent_training_resumes_bit_identically(
         config = yaml.safe_load((reference / "config.yaml").read_text())
         config["agent"]["n_envs"] = n_envs
         config["agent"]["overlap"] = overlap
+        config["agent"]["backend"] = backend
         (run / "config.yaml").write_text(yaml.safe_dump(config))
     state = runs["killed"] / "agents" / "agent4" / "checkpoint.json"
     train = ["agent", "train", "--agent", "agent4", "--run"]
@@ -142,15 +147,26 @@ def test_killed_agent_training_resumes_bit_identically(
     run_nbv(*train, str(runs["whole"]))
     whole, killed = (runs[k] / "agents" / "agent4" for k in ("whole", "killed"))
     assert json.loads((killed / "training.json").read_text())["steps"] == 120
+    assert json.loads((killed / "training.json").read_text())["backend"] == backend
     assert json.loads(state.read_text())["num_timesteps"] == 120
     assert (killed / "validation.csv").read_text() == (whole / "validation.csv").read_text()
+    a, b = (_agent_weights(d / "best_model.zip") for d in (whole, killed))
+    assert a.keys() == b.keys() and a
+    for key in a:
+        assert np.array_equal(a[key], b[key]), key
+
+
+def _agent_weights(path: Path) -> dict[str, np.ndarray]:
+    """An agent file's weights as arrays, of either backend's format."""
+    from nbv.agent.backend import file_backend
+
+    if file_backend(path) == "sbx":
+        with np.load(path, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files if not k.startswith(("key/", "count/"))}
     from stable_baselines3 import SAC
 
-    a, b = (
-        SAC.load(d / "best_model.zip", device="cpu").policy.state_dict() for d in (whole, killed)
-    )
-    for key in a:
-        assert torch.equal(a[key], b[key]), key
+    state = SAC.load(path, device="cpu").policy.state_dict()
+    return {k: v.numpy() for k, v in state.items()}
 
 
 def test_corrupted_chunk_and_checkpoint_give_clear_errors(reference: Path, tmp_path: Path):

@@ -39,18 +39,20 @@ def main() -> int:
         help="only the serial 1-env loop and the agent.overlap variants (1 env, 1 batched env, 2 envs)",
     )
     args = ap.parse_args()
-    from nbv.bench.harness import bench_training_loop
+    from nbv.bench.harness import TRAINING_LOOPS, bench_training_loop
     from nbv.config import load_config
 
     cfg = load_config(args.config)
     runs: dict[str, list[float]] = {}
     for _ in range(args.reps):
         if args.sbx:
-            from sbx import SAC as SBX_SAC
-
-            for algo, sac in (("sb3", None), ("sbx", SBX_SAC)):
-                v = bench_training_loop(cfg, args.steps, args.run, "robot", 1, "subprocess", sac)
-                runs.setdefault(algo, []).append(v)
+            for key, (n, kind, backend, overlap) in TRAINING_LOOPS.items():
+                if args.overlap_only and not overlap and key != "1env":
+                    continue
+                v = bench_training_loop(
+                    cfg, args.steps, args.run, "robot", n, kind, backend, overlap
+                )
+                runs.setdefault(key, []).append(v)
         else:
             for key, n, kind, overlap in (
                 ("1env", 1, "subprocess", False),

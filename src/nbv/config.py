@@ -346,6 +346,12 @@ class AgentConfig:
         "gradient update (the next action then comes from the policy one update older); "
         "faster on 2+ cores (docs/PERFORMANCE.md)",
     )
+    backend: Literal["sb3", "sbx"] = _f(
+        "sb3",
+        "the SAC implementation: sb3 = stable-baselines3 (PyTorch); sbx = SBX (JAX, the same "
+        'algorithm and settings, its update one compiled call; pip install -e ".[sbx]"; '
+        "docs/PERFORMANCE.md)",
+    )
     init_from: str = _f("", "start from this agent's best weights (agent5: agent4)")
     val_every_steps: int = _f(paper.SAC.val_every_steps, "validation interval (steps)", lo=1)
     val_episodes_per_object: int = _f(
@@ -545,6 +551,7 @@ ADDED_KEYS: dict[str, Any] = {
     "env.unreachable": None,
     "env.reward": None,
     "agent.overlap": None,
+    "agent.backend": None,
     "agent.select_by": "cdiff",  # before it, every agent was picked by the per-view C_diff
     "classifier.finetune_lr": None,
     "classifier.finetune_lr_step_epochs": None,
@@ -823,6 +830,11 @@ def validate(cfg: ExperimentConfig) -> None:
     if cfg.agent.device not in ("auto", "cpu", "cuda"):
         raise ConfigError(
             f"agent.device: invalid value {cfg.agent.device!r} (allowed: auto | cpu | cuda)"
+        )
+    if cfg.agent.backend == "sbx" and cfg.agent.target_update_interval != 1:
+        raise ConfigError(
+            f"agent.target_update_interval: invalid value {cfg.agent.target_update_interval} "
+            "with agent.backend=sbx (SBX updates the targets every gradient step; allowed: 1)"
         )
 
 

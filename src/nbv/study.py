@@ -323,22 +323,13 @@ def evaluate_agent(cfg: ExperimentConfig, run: Path, agent: str) -> EvalSummary:
                     continue
                 log(f"[eval {name}/{policy_name}] {why}: evaluating again")
             if policy_name == "agent":
-                from stable_baselines3 import SAC
-
-                from nbv.agent.safe_zip import safe_custom_objects
+                from nbv.agent.backend import load_policy
 
                 advice = (
                     f"retrain it: delete {str(layout.agent(name).dir)!r} and run `nbv agent "
                     f"train --agent {agent} --run {run}`"
                 )
-                custom = safe_custom_objects(best, advice)  # no code from the file runs
-                try:
-                    policy: Any = SAC.load(best, device=acfg.agent.device, custom_objects=custom)
-                except Exception as exc:
-                    raise DataError(
-                        f"agent checkpoint {str(best)!r} cannot be loaded ({type(exc).__name__}); "
-                        f"{advice}"
-                    ) from None
+                policy: Any = load_policy(best, acfg, env, advice)  # no code from the file runs
             else:
                 kwargs: dict[str, Any] = {}
                 if policy_name == "fixed_tour":

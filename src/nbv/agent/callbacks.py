@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
-from nbv.agent.safe_zip import save_model_zip
+from nbv.agent.backend import save_model
 from nbv.io import atomic_write_csv
 from nbv.run import AgentFiles
 
@@ -70,7 +70,7 @@ class Validation(BaseCallback):
         value = row[self.key]
         if value > self.best:
             self.best = value
-            save_model_zip(model, self.files.best)
+            save_model(model, self.files.best)
         what = "mean C_diff" if self.key == "mean_cdiff" else "fused C_diff"
         self.log(
             f"[{self.files.dir.name}] step {model.num_timesteps}: validation {what} "

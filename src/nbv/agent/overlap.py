@@ -29,17 +29,19 @@ from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
 
 
-class OverlappedSAC(SAC):
-    """SB3's SAC whose gradient steps run during the next env step (see the module). Its env is
-    an :class:`OverlappedVecEnv` (``make_vec_env`` makes one with ``agent.overlap``); each
+class DeferredUpdates:
+    """Mixin for an off-policy algorithm of SB3's API (stable-baselines3's SAC, SBX's) whose
+    gradient steps run during the next env step (see the module). Its env is an
+    :class:`OverlappedVecEnv` (``make_vec_env`` makes one with ``agent.overlap``); each
     ``learn()`` has it run the deferred steps."""
 
     _deferred: tuple[int, int] | None = None
 
     def _setup_learn(self, *args: Any, **kwargs: Any) -> Any:
-        out = super()._setup_learn(*args, **kwargs)
-        if isinstance(self.env, OverlappedVecEnv):
-            self.env.during_step = self.flush
+        out = super()._setup_learn(*args, **kwargs)  # type: ignore[misc]
+        env = getattr(self, "env", None)
+        if isinstance(env, OverlappedVecEnv):
+            env.during_step = self.flush
         return out
 
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
@@ -51,10 +53,24 @@ class OverlappedSAC(SAC):
         if self._deferred is not None:
             gradient_steps, batch_size = self._deferred
             self._deferred = None
-            super().train(gradient_steps, batch_size)
+            super().train(gradient_steps, batch_size)  # type: ignore[misc]
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "_deferred"]
+        return [*super()._excluded_save_params(), "_deferred"]  # type: ignore[misc]
+
+
+class OverlappedSAC(DeferredUpdates, SAC):
+    """stable-baselines3's SAC with its updates deferred (:class:`DeferredUpdates`)."""
+
+
+_OVERLAPPED: dict[type, type] = {SAC: OverlappedSAC}
+
+
+def overlapped(algo: type) -> type:
+    """``algo`` (an off-policy class of SB3's API, e.g. SBX's SAC) with its updates deferred."""
+    if algo not in _OVERLAPPED:
+        _OVERLAPPED[algo] = type(f"Overlapped{algo.__name__}", (DeferredUpdates, algo), {})
+    return _OVERLAPPED[algo]
 
 
 class OverlappedVecEnv(VecEnvWrapper):
@@ -80,5 +96,5 @@ class OverlappedVecEnv(VecEnvWrapper):
 
 def flush(model: Any) -> None:
     """Run ``model``'s deferred gradient steps, if it defers them (any other model: nothing)."""
-    if isinstance(model, OverlappedSAC):
+    if isinstance(model, DeferredUpdates):
         model.flush()

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from nbv import paper
-from nbv.agent.safe_zip import save_model_zip
+from nbv.agent.backend import save_model
 from nbv.config import ExperimentConfig, save_config, selection_metric
 from nbv.env.factory import make_vec_env, vec_env_kind
 from nbv.errors import ConfigError, DataError
@@ -143,6 +143,7 @@ def hparams(cfg: ExperimentConfig) -> dict[str, Any]:
         "net_arch": str(list(a.net_arch)),
         "n_envs": a.n_envs,
         "overlap": a.overlap,
+        "backend": a.backend,
         "init_from": a.init_from or "-",
     }
 
@@ -174,6 +175,7 @@ def train(
     import torch
     from stable_baselines3.common.callbacks import CallbackList
 
+    from nbv.agent.backend import sbx_sac
     from nbv.agent.callbacks import Checkpoints, HParams, ProgressBar, Validation
     from nbv.env import NextBestViewEnv
 
@@ -185,6 +187,8 @@ def train(
         log(f"[{name}] already trained ({finished.steps} steps)")
         return finished
     state = read_checkpoint(files.dir)  # checked before any env or file is made
+    if cfg.agent.backend == "sbx":
+        sbx_sac()  # installed, or a one-line error before anything is written
     files.dir.mkdir(parents=True, exist_ok=True)  # after the checks: a refused call writes nothing
     save_config(cfg, files.config)
     a = cfg.agent
@@ -254,6 +258,7 @@ def train(
         n_envs=a.n_envs,
         vec_env=vec_env_kind(cfg) if a.n_envs > 1 or a.overlap else "single",
         overlap=a.overlap,
+        backend=a.backend,
         validation_sha256=file_sha256(files.validation),
     )
     summary.to_json(files.training)
@@ -314,40 +319,27 @@ def _load_or_create(
     log: Callable[[str], Any],
 ) -> Any:
     """The model of the last checkpoint with its replay buffer and generators (``state``), or a
-    new SAC, started from ``init``'s weights if given."""
-    from stable_baselines3 import SAC
+    new SAC (of ``agent.backend``), started from ``init``'s weights if given."""
+    from nbv.agent import backend
 
-    from nbv.agent.overlap import OverlappedSAC
-
-    algo = OverlappedSAC if cfg.agent.overlap else SAC  # the same SAC, its updates deferred
     name = files.dir.name
+    kwargs = sac_kwargs(cfg, n_classes, files.tensorboard)
     if state is None:
-        model = algo("MlpPolicy", vec, **sac_kwargs(cfg, n_classes, files.tensorboard))
+        model = backend.make_model(cfg, vec, kwargs)
         if init is not None:
-            model.set_parameters(str(init), exact_match=True, device=model.device)
+            backend.initialise_from(
+                model, init, f"retrain {cfg.agent.init_from!r} or set agent.init_from=''"
+            )
             log(f"[{name}] initialised from {init}")
         return model
-    from nbv.agent.safe_zip import safe_custom_objects
-
     folder = files.dir / state["folder"]
-    # no code from the file runs
-    custom = safe_custom_objects(
-        folder / "model.zip", f"delete {str(files.dir / CHECKPOINT)!r} to restart this agent"
+    model = backend.load_for_training(
+        cfg,
+        folder / "model.zip",
+        vec,
+        kwargs,
+        f"delete {str(files.dir / CHECKPOINT)!r} to restart this agent",
     )
-    try:
-        model = algo.load(
-            folder / "model.zip",
-            env=vec,
-            device=cfg.agent.device,
-            tensorboard_log=str(files.tensorboard),
-            force_reset=False,  # keep the saved observation: the restored envs must match it
-            custom_objects=custom,
-        )
-    except Exception as exc:
-        raise DataError(
-            f"agent checkpoint {str(folder / 'model.zip')!r} cannot be loaded ({type(exc).__name__}); "
-            f"delete {str(files.dir / CHECKPOINT)!r} to restart this agent"
-        ) from None
     load_replay_buffer(model.replay_buffer, folder / "replay_buffer.npz")
     exact = restore_generators(model, vec, folder / "generators.json")
     log(
@@ -395,7 +387,7 @@ def write_checkpoint(
         hashes = committed["sha256"]
         folder = out / committed["folder"]
     else:
-        save_model_zip(model, folder / "model.zip")
+        save_model(model, folder / "model.zip")
         save_replay_buffer(model.replay_buffer, folder / "replay_buffer.npz")
         save_generators(model, folder / "generators.json", at_starts)
         hashes = {f: file_sha256(folder / f) for f in _CHECKPOINT_FILES}

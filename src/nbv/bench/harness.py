@@ -300,11 +300,20 @@ def bench_env_step_breakdown(
     }
 
 
-def bench_sac(cfg: ExperimentConfig, updates: int) -> dict[str, float]:
-    """SAC gradient updates per second (the paper's [64, 64] net, batch 256) on a filled buffer."""
+def sbx_installed() -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec("sbx") is not None
+
+
+def bench_sac(cfg: ExperimentConfig, updates: int, backend: str = "sb3") -> float:
+    """SAC gradient updates per second (the paper's [64, 64] net, batch 256) on a filled buffer,
+    one ``train(gradient_steps=1)`` call per update as the training loop makes them, with
+    ``backend``'s SAC (``agent.backend``: sb3 or sbx): the median of 5 stretches."""
     import gymnasium as gym
     import torch
-    from stable_baselines3 import SAC
+
+    from nbv.agent.backend import algo_class
 
     torch.set_num_threads(1)
     obs_dim = 8
@@ -321,14 +330,14 @@ def bench_sac(cfg: ExperimentConfig, updates: int) -> dict[str, float]:
         def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
             return np.zeros(obs_dim, np.float32), 0.0, False, False, {}
 
-    env = NullEnv()
-    model = SAC(
+    model = algo_class(backend, False)(
         "MlpPolicy",
-        env,
+        NullEnv(),
         batch_size=cfg.agent.batch_size,
         policy_kwargs={"net_arch": list(cfg.agent.net_arch)},
         device="cpu",
         learning_starts=0,
+        seed=0,
     )
     buf = model.replay_buffer
     assert buf is not None
@@ -345,10 +354,15 @@ def bench_sac(cfg: ExperimentConfig, updates: int) -> dict[str, float]:
     from stable_baselines3.common.logger import configure
 
     model.set_logger(configure(None, []))
-    model.train(gradient_steps=5, batch_size=cfg.agent.batch_size)
-    t = time.perf_counter()
-    model.train(gradient_steps=updates, batch_size=cfg.agent.batch_size)
-    return {"sac_updates_per_s": updates / (time.perf_counter() - t)}
+    for _ in range(5):  # SBX compiles its update at the first call
+        model.train(gradient_steps=1, batch_size=cfg.agent.batch_size)
+    rates = []
+    for _ in range(5):
+        t = time.perf_counter()
+        for _ in range(max(1, updates // 5)):
+            model.train(gradient_steps=1, batch_size=cfg.agent.batch_size)
+        rates.append(max(1, updates // 5) / (time.perf_counter() - t))
+    return float(statistics.median(rates))
 
 
 def bench_generation(cfg: ExperimentConfig, tmp: Path, workers: int) -> float:
@@ -396,25 +410,21 @@ def bench_training_loop(
     mode: str = "objects",
     n_envs: int = 1,
     kind: str = "subprocess",
-    sac: Any = None,
+    backend: str = "sb3",
     overlap: bool = False,
 ) -> float:
     """SAC training env steps/s end to end (env steps + updates), with the paper's one gradient
     update per env step: ``n_envs`` envs (``kind`` subprocess or batched, as ``agent.n_envs`` /
     ``agent.vec_env``) and ``gradient_steps = n_envs`` per call, so the envs step at once while
-    the updates stay one per step. ``sac``: the SAC class (default stable-baselines3's; SBX's
-    has the same API). ``overlap``: as ``agent.overlap`` (the env steps in a worker while the
-    update runs; SB3's SAC only)."""
+    the updates stay one per step. ``backend``: whose SAC (``agent.backend``: sb3 or sbx).
+    ``overlap``: as ``agent.overlap`` (the envs step in workers while the update runs)."""
     import torch
 
+    from nbv.agent.backend import algo_class
     from nbv.env.factory import make_vec_env
 
-    if overlap:
-        from nbv.agent.overlap import OverlappedSAC as sac
-    elif sac is None:
-        from stable_baselines3 import SAC as sac
-
     torch.set_num_threads(1)
+    sac = algo_class(backend, overlap)
     ecfg = with_overrides(cfg, f"scene.mode={mode}", f"agent.overlap={str(overlap).lower()}")
     vec = make_vec_env(
         ecfg, run, 0, n=n_envs, kind=kind, classifier=_bench_classifier(ecfg, run), monitor=False
@@ -437,9 +447,23 @@ def bench_training_loop(
         model.learn(steps, reset_num_timesteps=False)
         if overlap:
             model.flush()  # the last step's update, in the time
-        return (model.num_timesteps - done) / (time.perf_counter() - t)
+        return float((model.num_timesteps - done) / (time.perf_counter() - t))
     finally:
         vec.close()
+
+
+#: the training loops nbv bench times (key suffix: n_envs, vec env kind, backend, overlap),
+#: each with one gradient update per env step
+TRAINING_LOOPS = {
+    "1env": (1, "subprocess", "sb3", False),
+    "2env_subprocess": (2, "subprocess", "sb3", False),
+    "2env_batched": (2, "batched", "sb3", False),
+    "1env_overlapped": (1, "subprocess", "sb3", True),
+    "2env_overlapped": (2, "subprocess", "sb3", True),
+    "1env_sbx": (1, "subprocess", "sbx", False),
+    "1env_overlapped_sbx": (1, "subprocess", "sbx", True),
+    "2env_overlapped_sbx": (2, "subprocess", "sbx", True),
+}
 
 
 def bench_endurance(cfg: ExperimentConfig, steps: int, run: Path | None) -> dict[str, Any]:
@@ -526,19 +550,21 @@ def run_bench(
         result[f"env_steps_per_s_robot_{n}env_reachable"] = bench_env(
             cfg, "robot", n, env_steps, run, reach
         )
-    log("bench: SAC updates")
-    result.update(bench_sac(cfg, 20 if quick else 300))
+    log("bench: SAC updates (stable-baselines3, SBX)")
+    updates = 20 if quick else 500
+    result["sac_updates_per_s"] = bench_sac(cfg, updates)
+    sbx = sbx_installed()
+    if sbx:
+        result["sac_updates_per_s_sbx"] = bench_sac(cfg, updates, "sbx")
     log("bench: SAC training loop")
     result["training_steps_per_s_objects"] = bench_training_loop(cfg, 40 if quick else 500, run)
     train_steps = 40 if quick else 1000
-    result["training_steps_per_s_robot_1env"] = bench_training_loop(cfg, train_steps, run, "robot")
-    for kind in ("subprocess", "batched"):
-        result[f"training_steps_per_s_robot_2env_{kind}"] = bench_training_loop(
-            cfg, train_steps, run, "robot", 2, kind
+    for key, (n, kind, backend, overlap) in TRAINING_LOOPS.items():
+        if backend == "sbx" and not sbx:
+            continue
+        result[f"training_steps_per_s_robot_{key}"] = bench_training_loop(
+            cfg, train_steps, run, "robot", n, kind, backend, overlap
         )
-    result["training_steps_per_s_robot_1env_overlapped"] = bench_training_loop(
-        cfg, train_steps, run, "robot", overlap=True
-    )
     log("bench: classifier training")
     result["classifier_training_images_per_s"] = bench_classifier_training(
         cfg, 64 if quick else 512
@@ -569,6 +595,10 @@ def targets(r: dict[str, Any], cfg: ExperimentConfig) -> dict[str, Any]:
         else f"render_ms_robot_{size}px"
     )
     parts = r["ik_ms_warm"] + r[render_key] + r[f"classifier_ms_b1_{cfg.classifier.inference}"]
+    loops = {k: v for k, v in r.items() if k.startswith("training_steps_per_s_robot_")}
+    fastest_key = max(loops, key=loops.__getitem__)
+    fastest = loops[fastest_key]
+    fastest_key = fastest_key.removeprefix("training_steps_per_s_robot_")
     out = {
         "env_step_over_parts": {
             "value": r["env_step_ms_robot_reachable"] / parts,
@@ -624,12 +654,33 @@ def targets(r: dict[str, Any], cfg: ExperimentConfig) -> dict[str, Any]:
             "target": ">= 100",
             "about": "robot-mode SAC training steps/s, 1 env with agent.overlap (one update per step)",
         },
+        # issue 29: the fastest loop (one update per env step) against today's serial SB3 loop
+        "training_fastest_over_serial": {
+            "value": fastest / r["training_steps_per_s_robot_1env"],
+            "target": ">= 2.5",
+            "about": f"robot-mode SAC training steps/s, the fastest loop ({fastest_key}) over "
+            "1 env serial with stable-baselines3",
+            "loop": fastest_key,
+        },
+        "training_fastest_steps_per_s": {
+            "value": fastest,
+            "target": ">= 300",
+            "about": f"robot-mode SAC training steps/s, the fastest loop ({fastest_key}); "
+            "machine-dependent",
+            "loop": fastest_key,
+        },
         "two_workers_over_one": {
             "value": r["generation_images_per_s_2workers"] / r["generation_images_per_s_1worker"],
             "target": ">= 1.7",
             "about": "image-set generation, images/s",
         },
     }
+    if "sac_updates_per_s_sbx" in r:
+        out["sbx_updates_over_sb3"] = {
+            "value": r["sac_updates_per_s_sbx"] / r["sac_updates_per_s"],
+            "target": ">= 2",
+            "about": "SAC updates/s ([64, 64], batch 256, one per call), SBX over stable-baselines3",
+        }
     # a fast path may be used only where it agrees with float32: the mode the env and the
     # evaluation use (classifier.inference) must; the others are reported beside it
     used = cfg.classifier.inference

@@ -1,0 +1,92 @@
+"""agent.backend: SBX's SAC beside stable-baselines3's, its model files plain arrays."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from nbv.agent import backend
+from nbv.config import load_config
+from nbv.errors import ConfigError, DataError
+
+KWARGS = {"learning_starts": 5, "batch_size": 8, "seed": 0, "verbose": 0, "device": "cpu"}
+
+
+def _cfg(name: str = "sbx", **extra: str):
+    return load_config("tiny", [f"agent.backend={name}", *(f"{k}={v}" for k, v in extra.items())])
+
+
+def _model(name: str = "sbx"):
+    cfg = _cfg(name)  # the agent's own net, as sac_kwargs gives it
+    kwargs = {**KWARGS, "policy_kwargs": {"net_arch": list(cfg.agent.net_arch)}}
+    return backend.make_model(cfg, gym.make("Pendulum-v1"), kwargs)
+
+
+def test_the_sbx_backend_needs_target_updates_every_step():
+    with pytest.raises(ConfigError, match="agent.target_update_interval: invalid value 2"):
+        _cfg(**{"agent.target_update_interval": "2"})
+    with pytest.raises(ConfigError, match="agent.backend"):
+        _cfg("jax")
+
+
+def test_without_sbx_installed_the_sbx_backend_is_a_one_line_error(monkeypatch):
+    monkeypatch.setitem(sys.modules, "sbx", None)  # import sbx then fails
+    with pytest.raises(ConfigError, match=r'pip install -e "\.\[sbx\]"'):
+        backend.algo_class("sbx", False)
+
+
+def test_an_sbx_model_file_is_plain_arrays_that_load_to_the_same_policy(tmp_path: Path):
+    pytest.importorskip("sbx")
+    model = _model()
+    model.learn(30)
+    path = tmp_path / "best_model.zip"
+    backend.save_model(model, path)
+    assert backend.file_backend(path) == "sbx"
+    with np.load(path, allow_pickle=False) as z:  # readable without pickle
+        assert all(z[k].dtype != object for k in z.files)
+        assert int(z["count/num_timesteps"]) == 30
+    env = gym.make("Pendulum-v1")
+    loaded = backend.load_policy(path, _cfg(), env, "retrain it")
+    obs = np.random.default_rng(0).normal(size=(5, 3)).astype(np.float32)
+    a, _ = model.predict(obs, deterministic=True)
+    b, _ = loaded.predict(obs, deterministic=True)
+    assert np.array_equal(a, b)
+    # a fresh model differs (the test can fail), and init_from takes the weights only
+    fresh = _model()
+    assert not np.array_equal(fresh.predict(obs, deterministic=True)[0], a)
+    backend.initialise_from(fresh, path, "retrain it")
+    assert np.array_equal(fresh.predict(obs, deterministic=True)[0], a)
+    assert fresh.num_timesteps == 0
+
+
+def test_damaged_or_foreign_sbx_files_are_one_line_errors(tmp_path: Path):
+    pytest.importorskip("sbx")
+    model = _model()
+    path = tmp_path / "model.zip"
+    backend.save_model(model, path)
+    with np.load(path) as z:
+        arrays = {k: z[k] for k in z.files}
+    # a pickled object where an array was: np.load refuses it, no code runs
+    crafted = {**arrays, "actor/params/params/Dense_0/kernel": np.array([object()], dtype=object)}
+    np.savez(tmp_path / "crafted.npz", **crafted)
+    with pytest.raises(DataError, match="cannot be loaded.*retrain it"):
+        backend.load_policy(tmp_path / "crafted.npz", _cfg(), gym.make("Pendulum-v1"), "retrain it")
+    # weights of another network size
+    other = {k: v for k, v in arrays.items() if "Dense_0" not in k}
+    np.savez(tmp_path / "other.npz", **other)
+    with pytest.raises(DataError, match="does not fit this agent"):
+        backend.load_policy(tmp_path / "other.npz", _cfg(), gym.make("Pendulum-v1"), "retrain it")
+    # an agent of the other backend cannot start this one, nor resume it
+    sb3 = _model("sb3")
+    backend.save_model(sb3, tmp_path / "sb3.zip")
+    assert backend.file_backend(tmp_path / "sb3.zip") == "sb3"
+    with pytest.raises(DataError, match="agent.backend=sb3, not sbx"):
+        backend.initialise_from(model, tmp_path / "sb3.zip", "retrain it")
+    with pytest.raises(DataError, match="agent.backend=sb3, not sbx"):
+        backend.load_for_training(
+            _cfg(), tmp_path / "sb3.zip", gym.make("Pendulum-v1"), dict(KWARGS), "delete it"
+        )
