@@ -47,6 +47,27 @@ def test_multiply_matches_matrices(a, b):
     assert 0.0 <= g.quat_angle_deg(a, b) <= 180.0
 
 
+@settings(max_examples=200, deadline=None)
+@given(
+    st.lists(st.floats(-2, 2, allow_nan=False), min_size=4, max_size=4),
+    quats,
+    st.lists(st.floats(0, 1, allow_nan=False), min_size=2, max_size=40),
+    st.integers(0, 39),
+)
+def test_one_quaternion_fast_paths_give_the_batch_paths_numbers(q, r, probs, target):
+    """normalize_quat, quat_angle_deg, quat_to_matrix and confidence_difference take a scalar
+    path for one quaternion / one view (the env's step): bit for bit the batch path's numbers
+    (a run's numbers do not change with the speed-up)."""
+    from nbv.classifier.metrics import confidence_difference
+
+    one, row = np.array(q), np.array([q])
+    assert np.array_equal(g.normalize_quat(one), g.normalize_quat(row)[0])
+    assert np.array_equal(g.quat_to_matrix(one), g.quat_to_matrix(row)[0])
+    assert g.quat_angle_deg(one, np.array(r)) == g.quat_angle_deg(row, np.array([r]))[0]
+    p, k = np.array(probs), target % len(probs)
+    assert confidence_difference(p, k) == confidence_difference(p[None], np.array([k]))[0]
+
+
 def test_uniform_sampler_is_uniform():
     q = g.random_quat_uniform(np.random.default_rng(0), 20000)
     assert np.allclose(np.linalg.norm(q, axis=1), 1)

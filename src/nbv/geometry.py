@@ -5,6 +5,8 @@ A pose is 7 numbers: position (m, world) then a unit quaternion (x, y, z, w).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 IDENTITY_QUAT = np.array([0.0, 0.0, 0.0, 1.0])
@@ -16,6 +18,13 @@ def normalize_quat(q: np.ndarray, eps: float = 1e-9) -> np.ndarray:
     (The first implementation produced NaN orientations from zero quaternions.)
     """
     q = np.asarray(q, dtype=np.float64)
+    if q.shape == (4,):  # one quaternion (most calls, in the env's step): the same numbers
+        x, y, z, w = q.tolist()
+        n = math.sqrt(x * x + y * y + z * z + w * w)
+        if not n > eps:
+            return IDENTITY_QUAT.copy()
+        out = q / n
+        return -out if out[3] < 0 else out
     n = np.linalg.norm(q, axis=-1, keepdims=True)
     safe = np.where(n > eps, q / np.maximum(n, eps), IDENTITY_QUAT)
     return np.where(safe[..., 3:4] < 0, -safe, safe)
@@ -39,6 +48,13 @@ def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def quat_angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray | float:
     """Angle of the rotation between two orientations, in [0, 180] degrees."""
     a, b = normalize_quat(a), normalize_quat(b)
+    if a.shape == b.shape == (4,):  # two quaternions: scalar arithmetic, the same numbers
+        ax, ay, az, aw = a.tolist()
+        bx, by, bz, bw = b.tolist()
+        d = min(max(abs(ax * bx + ay * by + az * bz + aw * bw), 0.0), 1.0)
+        return float(
+            np.degrees(2.0 * np.arccos(d))
+        )  # numpy's arccos: libm's differs in the last bit
     dot = np.clip(np.abs(np.sum(a * b, axis=-1)), 0.0, 1.0)
     out = np.degrees(2.0 * np.arccos(dot))
     return float(out) if np.ndim(out) == 0 else out
@@ -46,7 +62,17 @@ def quat_angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray | float:
 
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
     """Rotation matrix (..., 3, 3) of unit quaternion(s)."""
-    x, y, z, w = np.moveaxis(normalize_quat(q), -1, 0)
+    q = normalize_quat(q)
+    if q.shape == (4,):  # one quaternion: scalar arithmetic, the same numbers
+        x, y, z, w = q.tolist()
+        return np.array(
+            [
+                [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+            ]
+        )
+    x, y, z, w = np.moveaxis(q, -1, 0)
     return np.stack(
         [
             np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),

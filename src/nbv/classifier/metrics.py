@@ -24,6 +24,16 @@ def confidence_difference(probs: np.ndarray, target: int | np.ndarray) -> np.nda
         that is not the arg-max gives a negative value.
     """
     p = np.asarray(probs, dtype=np.float64)
+    if (
+        p.ndim == 1
+        and len(p) >= 2
+        and isinstance(target, int | np.integer)
+        and 0 <= target < len(p)
+    ):
+        # one view (the env's step): the same number as the batch path below, without copies
+        k = int(target)
+        others = np.maximum(p[:k].max(initial=-np.inf), p[k + 1 :].max(initial=-np.inf))
+        return float(p[k] - others)
     single = p.ndim == 1
     if single:
         p = p[None, :]

@@ -398,11 +398,9 @@ class NextBestViewEnv(gym.Env):
         deg, metres = self.new_view_thresholds()
         # the rule before the thresholds (-1): within the tolerances, inclusive
         near = operator.le if self.cfg.env.new_view_min_rotation_deg == -1 else operator.lt
-        return any(
-            near(np.linalg.norm(p[:3] - pose[:3]), metres)
-            and near(quat_angle_deg(p[3:], pose[3:]), deg)
-            for p in self._fused_poses
-        )
+        fused = np.asarray(self._fused_poses)  # one comparison for all of them (each a row)
+        close = near(np.linalg.norm(fused[:, :3] - pose[:3], axis=-1), metres)
+        return bool(np.any(close & near(quat_angle_deg(fused[:, 3:], pose[3:]), deg)))
 
     def _classify(self, image: np.ndarray | None) -> np.ndarray | None:
         return None if image is None else self.classifier.predict_proba(image[None])[0]

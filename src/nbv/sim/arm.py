@@ -275,7 +275,10 @@ class Arm:
         cfg = self.cfg
         target = np.concatenate([np.asarray(pose[:3], dtype=np.float64), normalize_quat(pose[3:7])])
         lo, hi = self.lower, self.upper
-        ranges = hi - lo
+        # PyBullet's arguments that do not change between solves, converted once
+        limits = {"lowerLimits": lo.tolist(), "upperLimits": hi.tolist()}
+        limits["jointRanges"] = (hi - lo).tolist()
+        position, orientation = target[:3].tolist(), target[3:].tolist()
         starts = [self.joint_positions()] if warm_start else []
         starts.append(self.home)
         if not self.clearly_unreachable(target):  # restarts only where they can help
@@ -294,11 +297,9 @@ class Arm:
                     "calculateInverseKinematics",
                     self.body,
                     self.ee_link,
-                    target[:3].tolist(),
-                    target[3:].tolist(),
-                    lowerLimits=lo.tolist(),
-                    upperLimits=hi.tolist(),
-                    jointRanges=ranges.tolist(),
+                    position,
+                    orientation,
+                    **limits,
                     restPoses=full.tolist(),
                     maxNumIterations=cfg.ik_inner_iterations,
                     residualThreshold=cfg.ik_residual_m,
