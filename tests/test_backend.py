@@ -90,3 +90,13 @@ def test_damaged_or_foreign_sbx_files_are_one_line_errors(tmp_path: Path):
         backend.load_for_training(
             _cfg(), tmp_path / "sb3.zip", gym.make("Pendulum-v1"), dict(KWARGS), "delete it"
         )
+
+
+def test_updates_stay_one_per_env_step_with_several_envs(tmp_path: Path):
+    """The paper's one update per transition: with n_envs envs a call collects n_envs
+    transitions, so it makes n_envs x agent.gradient_steps updates."""
+    from nbv.agent.sac import sac_kwargs
+
+    for n, per_step, expected in ((1, 1, 1), (2, 1, 2), (2, 3, 6)):
+        cfg = load_config("tiny", [f"agent.n_envs={n}", f"agent.gradient_steps={per_step}"])
+        assert sac_kwargs(cfg, 3, tmp_path)["gradient_steps"] == expected

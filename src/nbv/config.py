@@ -326,7 +326,12 @@ class AgentConfig:
         lo=-1,
     )
     train_freq: int = _f(paper.SAC.train_freq, "update every N steps", lo=1)
-    gradient_steps: int = _f(paper.SAC.gradient_steps, "gradient steps per update", lo=1)
+    gradient_steps: int = _f(
+        paper.SAC.gradient_steps,
+        "gradient steps per env step (with n_envs = N, N x this per update call, so the "
+        "updates per transition stay the paper's)",
+        lo=1,
+    )
     target_update_interval: int = _f(
         paper.SAC.target_update_interval, "target network update interval", lo=1
     )

@@ -47,4 +47,11 @@ def machine_info(libraries: bool = True) -> dict[str, Any]:
         info["pybullet_api"] = pybullet.getAPIVersion()
         info["gymnasium"] = gymnasium.__version__
         info["stable_baselines3"] = stable_baselines3.__version__
+        from importlib import metadata
+
+        for dist in ("sbx-rl", "jax"):  # agent.backend=sbx, where installed
+            try:
+                info[dist.replace("-", "_")] = metadata.version(dist)
+            except metadata.PackageNotFoundError:
+                info[dist.replace("-", "_")] = None
     return info

@@ -297,7 +297,9 @@ def sac_kwargs(cfg: ExperimentConfig, n_classes: int, tensorboard: Path) -> dict
         tau=a.tau,
         gamma=a.gamma,
         train_freq=a.train_freq,
-        gradient_steps=a.gradient_steps,
+        # per env step, as the paper's one update per transition: with n_envs envs a call
+        # collects n_envs transitions, so it makes n_envs x gradient_steps updates
+        gradient_steps=a.gradient_steps * a.n_envs,
         ent_coef=a.ent_coef if a.ent_coef.startswith("auto") else float(a.ent_coef),
         target_update_interval=a.target_update_interval,
         target_entropy=a.target_entropy if a.target_entropy == "auto" else float(a.target_entropy),
