@@ -1,17 +1,16 @@
-"""Dev tool: robot-mode SAC training speed (issue 15's >= 100 steps/s), medians of several runs.
+"""Dev tool: robot-mode SAC training speed (issue 29's loops), medians of several runs.
 
   OMP_NUM_THREADS=1 .venv/bin/python tools/bench_training.py --run runs/standard
-  # and, where SBX is installed (pip install sbx-rl), SBX's SAC beside SB3's in the same loop:
-  XLA_FLAGS="--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1" \\
-      OMP_NUM_THREADS=1 python tools/bench_training.py --run runs/standard --sbx
+  # with SBX installed (pip install -e ".[sbx]"): every loop of nbv bench, both backends
+  OMP_NUM_THREADS=1 .venv/bin/python tools/bench_training.py --run runs/standard --sbx
 
 nbv bench's training loop (:func:`nbv.bench.harness.bench_training_loop`), interleaved: without
---sbx with 1 env (serial; with agent.overlap: the env in a worker while the update runs; and
-with agent.overlap and vec_env=batched: the worker moves and renders, this process updates and
-classifies), 2 subprocess envs and 2 batched envs (2 updates per call), and 2 subprocess envs
-with agent.overlap (the two workers step while this process runs the two updates); with --sbx
-stable-baselines3's and SBX's SAC on 1 env, the same settings. Prints JSON; measure on an idle
-machine.
+--sbx stable-baselines3's SAC with 1 env (serial; with agent.overlap: the env in a worker while
+the update runs; and with agent.overlap and vec_env=batched: the worker moves and renders, this
+process updates and classifies), 2 subprocess envs and 2 batched envs (2 updates per call), and
+2 subprocess envs with agent.overlap (the two workers step while this process runs the two
+updates); with --sbx the loops of ``TRAINING_LOOPS`` (nbv bench's, SB3's and SBX's). Prints
+JSON; measure on an idle machine.
 """
 
 from __future__ import annotations
@@ -32,7 +31,7 @@ def main() -> int:
     ap.add_argument("--run", type=Path, default=None, help="a run with M(S_objects) (optional)")
     ap.add_argument("--steps", type=int, default=1000)
     ap.add_argument("--reps", type=int, default=3)
-    ap.add_argument("--sbx", action="store_true", help="SB3 against SBX instead")
+    ap.add_argument("--sbx", action="store_true", help="nbv bench's loops, SB3's and SBX's SAC")
     ap.add_argument(
         "--overlap-only",
         action="store_true",
