@@ -73,7 +73,7 @@ def test_damaged_or_foreign_sbx_files_are_one_line_errors(tmp_path: Path):
     # a pickled object where an array was: np.load refuses it, no code runs
     crafted = {**arrays, "actor/params/params/Dense_0/kernel": np.array([object()], dtype=object)}
     np.savez(tmp_path / "crafted.npz", **crafted)
-    with pytest.raises(DataError, match="cannot be loaded.*retrain it"):
+    with pytest.raises(DataError, match="cannot be read.*retrain it"):
         backend.load_policy(tmp_path / "crafted.npz", _cfg(), gym.make("Pendulum-v1"), "retrain it")
     # weights of another network size
     other = {k: v for k, v in arrays.items() if "Dense_0" not in k}

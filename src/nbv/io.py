@@ -134,6 +134,19 @@ def atomic_save_npz(path: Path | str, arrays: dict[str, np.ndarray]) -> None:
         np.savez(fh, allow_pickle=False, **arrays)
 
 
+def read_npz(path: Path | str, what: str, advice: str = "") -> dict[str, np.ndarray]:
+    """Every array of an npz, read without pickle (so loading it cannot run code); a missing
+    or damaged file is one :class:`DataError` naming ``what`` and the path, then ``advice``."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    except Exception as exc:
+        raise DataError(
+            f"{what} {str(path)!r} cannot be read ({type(exc).__name__}: {exc})"
+            + (f"; {advice}" if advice else "")
+        ) from None
+
+
 def atomic_save_with(path: Path | str, writer: Callable[[Path], None]) -> None:
     """For libraries that insist on writing to a path themselves (torch, SB3, matplotlib)."""
     path = Path(path)

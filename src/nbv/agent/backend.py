@@ -118,13 +118,9 @@ def _sbx_arrays(model: Any) -> dict[str, np.ndarray]:
 
 
 def _read_npz(path: Path, advice: str) -> dict[str, np.ndarray]:
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            data = {k: z[k] for k in z.files}
-    except Exception as exc:
-        raise DataError(
-            f"agent checkpoint {str(path)!r} cannot be loaded ({type(exc).__name__}); {advice}"
-        ) from None
+    from nbv.io import read_npz
+
+    data = read_npz(path, "agent checkpoint", advice)
     if SBX_FORMAT not in data:
         raise DataError(f"agent checkpoint {str(path)!r} is not an sbx agent's; {advice}")
     return data

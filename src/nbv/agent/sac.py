@@ -30,6 +30,7 @@ from nbv.io import (
     atomic_write_json,
     file_sha256,
     read_json,
+    read_npz,
 )
 from nbv.results import SELECTION_COLUMN, TrainingSummary
 from nbv.run import AgentFiles, RunLayout
@@ -514,13 +515,7 @@ def save_replay_buffer(buffer: Any, path: Path) -> None:
 
 def load_replay_buffer(buffer: Any, path: Path) -> None:
     """Fill ``buffer`` from :func:`save_replay_buffer`'s file (read without pickle)."""
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            data = {k: z[k] for k in z.files}
-    except Exception as exc:
-        raise DataError(
-            f"replay buffer {str(path)!r} cannot be read ({type(exc).__name__}: {exc})"
-        ) from None
+    data = read_npz(path, "replay buffer")
     try:
         for k in _BUFFER_ARRAYS:
             target = getattr(buffer, k, None)
