@@ -312,7 +312,8 @@ class EnvConfig:
 
 @dataclass(frozen=True)
 class AgentConfig:
-    """Soft Actor-Critic (stable-baselines3) with the paper's settings as defaults."""
+    """Soft Actor-Critic (stable-baselines3, or SBX: ``backend``) with the paper's settings as
+    defaults."""
 
     total_steps: int = _f(paper.SAC.total_steps, "environment steps", lo=1, hi=1_000_000_000)
     batch_size: int = _f(paper.SAC.batch_size, "SAC batch size", lo=1)

@@ -1,5 +1,6 @@
-"""Soft Actor-Critic agents (stable-baselines3) with the paper's settings, validation, checkpoints
-that include the replay buffer, and resume.
+"""Soft Actor-Critic agents (stable-baselines3's, or SBX's with ``agent.backend: sbx``:
+:mod:`nbv.agent.backend`) with the paper's settings, validation, checkpoints that include the
+replay buffer, and resume.
 
 Layout of one agent: ``agents/<name>/``
   ``config.yaml`` (the agent's resolved config), ``checkpoints/step_<N>/`` with ``model.zip`` and
