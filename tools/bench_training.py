@@ -4,13 +4,11 @@
   # with SBX installed (pip install -e ".[sbx]"): every loop of nbv bench, both backends
   OMP_NUM_THREADS=1 .venv/bin/python tools/bench_training.py --run runs/standard --sbx
 
-nbv bench's training loop (:func:`nbv.bench.harness.bench_training_loop`), interleaved: without
---sbx stable-baselines3's SAC with 1 env (serial; with agent.overlap: the env in a worker while
-the update runs; and with agent.overlap and vec_env=batched: the worker moves and renders, this
-process updates and classifies), 2 subprocess envs and 2 batched envs (2 updates per call), and
-2 subprocess envs with agent.overlap (the two workers step while this process runs the two
-updates); with --sbx the loops of ``TRAINING_LOOPS`` (nbv bench's, SB3's and SBX's). Prints
-JSON; measure on an idle machine.
+nbv bench's training loops (:data:`nbv.bench.harness.TRAINING_LOOPS`: stable-baselines3's SAC
+with 1 env serial and with agent.overlap, 2 subprocess and 2 batched envs with 2 updates per
+call, 2 envs with agent.overlap; with --sbx SBX's loops too) and one more, 1 env with
+agent.overlap and vec_env=batched (the worker moves and renders, this process updates and
+classifies), interleaved. Prints JSON; measure on an idle machine.
 """
 
 from __future__ import annotations
@@ -42,31 +40,16 @@ def main() -> int:
     from nbv.config import load_config
 
     cfg = load_config(args.config)
+    # nbv bench's loops (SBX's with --sbx), and the overlapped env with its forward here
+    loops = {k: v for k, v in TRAINING_LOOPS.items() if args.sbx or v[2] == "sb3"}
+    loops["1env_batched_overlapped"] = (1, "batched", "sb3", True)
+    if args.overlap_only:  # the serial 1-env loop and the overlapped ones
+        loops = {k: v for k, v in loops.items() if v[3] or k == "1env"}
     runs: dict[str, list[float]] = {}
     for _ in range(args.reps):
-        if args.sbx:
-            for key, (n, kind, backend, overlap) in TRAINING_LOOPS.items():
-                if args.overlap_only and not overlap and key != "1env":
-                    continue
-                v = bench_training_loop(
-                    cfg, args.steps, args.run, "robot", n, kind, backend, overlap
-                )
-                runs.setdefault(key, []).append(v)
-        else:
-            for key, n, kind, overlap in (
-                ("1env", 1, "subprocess", False),
-                ("1env_overlapped", 1, "subprocess", True),
-                ("1env_batched_overlapped", 1, "batched", True),
-                ("2env_subprocess", 2, "subprocess", False),
-                ("2env_batched", 2, "batched", False),
-                ("2env_overlapped", 2, "subprocess", True),
-            ):
-                if args.overlap_only and not overlap and n != 1:
-                    continue
-                v = bench_training_loop(
-                    cfg, args.steps, args.run, "robot", n, kind, overlap=overlap
-                )
-                runs.setdefault(key, []).append(v)
+        for key, (n, kind, backend, overlap) in loops.items():
+            v = bench_training_loop(cfg, args.steps, args.run, "robot", n, kind, backend, overlap)
+            runs.setdefault(key, []).append(v)
         print({k: round(v[-1], 1) for k, v in runs.items()}, flush=True)
     out = {
         k: {"runs": [round(x, 1) for x in v], "median": round(statistics.median(v), 1)}

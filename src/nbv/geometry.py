@@ -52,9 +52,8 @@ def quat_angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray | float:
         ax, ay, az, aw = a.tolist()
         bx, by, bz, bw = b.tolist()
         d = min(max(abs(ax * bx + ay * by + az * bz + aw * bw), 0.0), 1.0)
-        return float(
-            np.degrees(2.0 * np.arccos(d))
-        )  # numpy's arccos: libm's differs in the last bit
+        # numpy's arccos, not math.acos: libm's differs from it in the last bit
+        return float(np.degrees(2.0 * np.arccos(d)))
     dot = np.clip(np.abs(np.sum(a * b, axis=-1)), 0.0, 1.0)
     out = np.degrees(2.0 * np.arccos(dot))
     return float(out) if np.ndim(out) == 0 else out

@@ -25,7 +25,6 @@ import numpy as np
 
 from nbv.errors import ConfigError, DataError
 
-BACKENDS = ("sb3", "sbx")
 #: the format tag of an sbx model file (a key of its npz)
 SBX_FORMAT = "nbv_sbx_sac_1"
 
@@ -63,9 +62,8 @@ def algo_class(backend: str, overlap: bool) -> type:
 
 
 def is_sbx(model: Any) -> bool:
-    return type(model).__module__.startswith("sbx") or any(
-        c.__module__.startswith("sbx") for c in type(model).__mro__
-    )
+    """Whether ``model`` is SBX's (its class or one it derives from, e.g. the overlapped one)."""
+    return any(c.__module__.startswith("sbx") for c in type(model).__mro__)
 
 
 def file_backend(path: Path) -> str:
@@ -175,7 +173,7 @@ def make_model(cfg: Any, env: Any, kwargs: dict[str, Any]) -> Any:
     algo = algo_class(a.backend, a.overlap)
     if a.backend == "sbx":
         kwargs = dict(kwargs)
-        kwargs.pop("target_update_interval", None)  # always 1 (check_backend)
+        kwargs.pop("target_update_interval", None)  # always 1 (config.validate)
         policy = dict(kwargs.get("policy_kwargs") or {})
         policy.pop("activation_fn", None)  # SBX's default is ReLU, as the paper's
         kwargs["policy_kwargs"] = policy
@@ -184,29 +182,37 @@ def make_model(cfg: Any, env: Any, kwargs: dict[str, Any]) -> Any:
 
 def load_for_training(cfg: Any, path: Path, env: Any, kwargs: dict[str, Any], advice: str) -> Any:
     """The model of a checkpoint, to continue training it on ``env``."""
-    if file_backend(path) != cfg.agent.backend:
+    written_by = file_backend(path)
+    if written_by != cfg.agent.backend:
         raise DataError(
-            f"agent checkpoint {str(path)!r} was trained with agent.backend="
-            f"{file_backend(path)}, not {cfg.agent.backend}; {advice}"
+            f"agent checkpoint {str(path)!r} was trained with agent.backend={written_by}, not "
+            f"{cfg.agent.backend}; {advice}"
         )
     if cfg.agent.backend == "sbx":
         data = _read_npz(path, advice)
         model = make_model(cfg, env, kwargs)
         _restore(model, data, path, advice, full=True)
         return model
+    return _load_sb3(
+        algo_class("sb3", cfg.agent.overlap),
+        path,
+        advice,
+        env=env,
+        device=cfg.agent.device,
+        tensorboard_log=kwargs.get("tensorboard_log"),
+        force_reset=False,  # keep the saved observation: the restored envs must match it
+    )
+
+
+def _load_sb3(algo: Any, path: Path, advice: str, **kwargs: Any) -> Any:
+    """``algo.load(path, **kwargs)`` of an SB3 zip, no code from the file run
+    (:func:`~nbv.agent.safe_zip.safe_custom_objects`); a failure is one line ending in
+    ``advice``."""
     from nbv.agent.safe_zip import safe_custom_objects
 
-    custom = safe_custom_objects(path, advice)  # no code from the file runs
-    algo: Any = algo_class("sb3", cfg.agent.overlap)
+    custom = safe_custom_objects(path, advice)
     try:
-        return algo.load(
-            path,
-            env=env,
-            device=cfg.agent.device,
-            tensorboard_log=kwargs.get("tensorboard_log"),
-            force_reset=False,  # keep the saved observation: the restored envs must match it
-            custom_objects=custom,
-        )
+        return algo.load(path, custom_objects=custom, **kwargs)
     except Exception as exc:
         raise DataError(
             f"agent checkpoint {str(path)!r} cannot be loaded ({type(exc).__name__}); {advice}"
@@ -216,10 +222,10 @@ def load_for_training(cfg: Any, path: Path, env: Any, kwargs: dict[str, Any], ad
 def initialise_from(model: Any, path: Path, advice: str) -> None:
     """``agent.init_from``: the weights and optimiser states of another agent's best model (its
     step counters and random state are not taken)."""
-    backend = "sbx" if is_sbx(model) else "sb3"
-    if file_backend(path) != backend:
+    backend, written_by = "sbx" if is_sbx(model) else "sb3", file_backend(path)
+    if written_by != backend:
         raise DataError(
-            f"agent {str(path)!r} was trained with agent.backend={file_backend(path)}, not "
+            f"agent {str(path)!r} was trained with agent.backend={written_by}, not "
             f"{backend}: an agent starts only from one of its own backend; {advice}"
         )
     if backend == "sbx":
@@ -251,12 +257,4 @@ def load_policy(path: Path, cfg: Any, env: Any, advice: str) -> Any:
         return model
     from stable_baselines3 import SAC
 
-    from nbv.agent.safe_zip import safe_custom_objects
-
-    custom = safe_custom_objects(path, advice)  # no code from the file runs
-    try:
-        return SAC.load(path, device=cfg.agent.device, custom_objects=custom)
-    except Exception as exc:
-        raise DataError(
-            f"agent checkpoint {str(path)!r} cannot be loaded ({type(exc).__name__}); {advice}"
-        ) from None
+    return _load_sb3(SAC, path, advice, device=cfg.agent.device)

@@ -356,12 +356,12 @@ def bench_sac(cfg: ExperimentConfig, updates: int, backend: str = "sb3") -> floa
     model.set_logger(configure(None, []))
     for _ in range(5):  # SBX compiles its update at the first call
         model.train(gradient_steps=1, batch_size=cfg.agent.batch_size)
-    rates = []
+    per_stretch, rates = max(1, updates // 5), []
     for _ in range(5):
         t = time.perf_counter()
-        for _ in range(max(1, updates // 5)):
+        for _ in range(per_stretch):
             model.train(gradient_steps=1, batch_size=cfg.agent.batch_size)
-        rates.append(max(1, updates // 5) / (time.perf_counter() - t))
+        rates.append(per_stretch / (time.perf_counter() - t))
     return float(statistics.median(rates))
 
 
