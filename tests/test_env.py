@@ -19,11 +19,17 @@ def make(fake_classifier, *overrides: str, preset: str = "tiny") -> NextBestView
 @pytest.mark.parametrize("observation", ["paper", "paper_code", "deployable", "deployable+"])
 @pytest.mark.parametrize("mode", ["objects", "robot"])
 def test_gymnasium_and_sb3_checkers_pass_without_warnings(fake_classifier, observation, mode):
-    """``deployable+``: with the step features, the refusal-closest move and the fused reward."""
+    """``deployable+``: with the step features, the refusal-closest move, the fused reward and
+    the view memory."""
     from gymnasium.utils.env_checker import check_env as gym_check
     from stable_baselines3.common.env_checker import check_env as sb3_check
 
-    extra = ["env.step_features=true", "env.unreachable=closest", "env.reward=fused_gain"]
+    extra = [
+        "env.step_features=true",
+        "env.unreachable=closest",
+        "env.reward=fused_gain",
+        "env.view_memory=true",
+    ]
     env = make(
         fake_classifier,
         f"env.observation={observation.rstrip('+')}",
@@ -224,6 +230,36 @@ def test_step_features_change_what_a_refused_step_shows(fake_classifier):
         assert obs0[16] == 1.0 and left == pytest.approx(1 - 1 / env.cfg.env.steps_per_episode)
         assert np.array_equal(obs1[:8], obs0[:8])  # the pose and C_diff are those of the old view
         env.close()
+
+
+def test_view_memory_marks_the_cells_of_the_fused_views(fake_classifier):
+    """The 14 cells are 0/1, the start view covers one, a new view seen from another side of
+    the object adds its cell, and a refused step (no new view) adds none."""
+    from nbv.geometry import VIEW_CELLS, view_sphere_coverage
+
+    env = make(fake_classifier, "scene.mode=objects", "env.view_memory=true")
+    obs, info = env.reset(seed=0)
+    memory = obs[-len(VIEW_CELLS) :]
+    assert env.observation_space.contains(obs) and memory.sum() == 1.0
+    for _ in range(4):
+        obs, _, _, _, info = env.step(env.action_space.sample())
+    memory = obs[-len(VIEW_CELLS) :]
+    assert set(np.unique(memory)) <= {0.0, 1.0} and memory.sum() >= 2
+    env.close()
+    env = make(fake_classifier, "scene.mode=robot", "env.view_memory=true")
+    obs0, _ = env.reset(seed=0)
+    obs1, _, _, _, info = env.step(np.array(UNREACHABLE))
+    assert info["refused"] and np.array_equal(obs1[-14:], obs0[-14:])
+    env.close()
+    # a pose's cell is the one facing the camera in the object's frame
+    eye = np.array([0.0, 0.0, 1.0])
+    ident = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0])  # the camera above, along +z
+    assert np.array_equal(view_sphere_coverage(ident, eye), np.eye(14)[4])
+    half_turn = np.array([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0])  # turned 180 degrees about x
+    assert np.array_equal(view_sphere_coverage(half_turn, eye), np.eye(14)[5])
+    both = view_sphere_coverage(np.stack([ident, half_turn, ident]), eye)
+    assert np.array_equal(both, np.eye(14)[4] + np.eye(14)[5])
+    assert view_sphere_coverage(np.zeros((0, 7)), eye).sum() == 0
 
 
 def test_unreachable_closest_moves_to_the_closest_pose_and_counts_its_view(fake_classifier):

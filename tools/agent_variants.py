@@ -43,6 +43,10 @@ sys.path.insert(0, str(ROOT / "src"))
 PAPER_REWARD = "env.reward=cdiff"
 BY_CDIFF = "agent.select_by=cdiff"
 
+#: the fused reward, the fused belief in the observation and the step features (a refused
+#: step shows; the time left)
+GAIN_BELIEF = ["env.reward=fused_gain", "env.fuse_probabilities=true", "env.step_features=true"]
+
 #: name -> the --set overrides it adds to the preset
 VARIANTS: dict[str, list[str]] = {
     "paper": [PAPER_REWARD],  # the paper's deployable agent: refuse, no step features, C_diff
@@ -65,6 +69,14 @@ VARIANTS: dict[str, list[str]] = {
     "fused_reward+fused_select": ["env.reward=fused_gain", "agent.select_by=fused_cdiff"],
     # fused_reward trained with agent.overlap (the env in a worker while the update runs)
     "fused_reward+overlap": ["env.reward=fused_gain", BY_CDIFF, "agent.overlap=true"],
+    # issue 30's search: each on the preset as it is (agent.select_by auto: the fused
+    # decision's validation C_diff with fused_gain), one thing added at a time
+    "preset": [],
+    "gain": ["env.reward=fused_gain"],
+    "gain+belief": [*GAIN_BELIEF],
+    "gain+belief+memory": [*GAIN_BELIEF, "env.view_memory=true"],
+    "gain+belief+memory+closest": [*GAIN_BELIEF, "env.view_memory=true", "env.unreachable=closest"],
+    "gain+belief+memory+delta": [*GAIN_BELIEF, "env.view_memory=true", "env.action_mode=delta"],
 }
 
 AGENT = "agent5-deployable"
@@ -130,7 +142,14 @@ def run_variant(
     }
 
 
-def run_baselines(source: Path, root: Path, preset: str, seed: int, episodes: int) -> None:
+def run_baselines(
+    source: Path,
+    root: Path,
+    preset: str,
+    seed: int,
+    episodes: int,
+    policies: tuple[str, ...] = BASELINE_POLICIES,
+) -> None:
     """greedy and oracle (with random and the sweep, as a check that the starts are the same)
     in a run folder of their own, under AGENT's evaluation folder; nothing is trained."""
     from nbv.run import RunLayout, open_run
@@ -140,7 +159,7 @@ def run_baselines(source: Path, root: Path, preset: str, seed: int, episodes: in
         PAPER_REWARD,  # what the first ones were made with; no baseline's choice depends on it
         f"seed={seed}",
         f"eval.episodes_per_object={episodes}",
-        f"eval.policies=[{', '.join(BASELINE_POLICIES)}]",
+        f"eval.policies=[{', '.join(policies)}]",
     ]
     folder = root / BASELINES
     run, cfg = open_run(folder, preset if not folder.exists() else None, sets)
@@ -186,13 +205,13 @@ KS = (1, 2, 3, 5, 10)
 DIFF_KS = (2, 3, 10)
 
 
-def _mean_ci(values: list[float], signed: bool = False) -> str:
-    """Mean and 95 % t-interval over seeds, in %."""
+def _mean_ci(values: list[float], signed: bool = False, scale: float = 100, digits: int = 1) -> str:
+    """Mean and 95 % t-interval over seeds, in % (``scale`` 100)."""
     import numpy as np
     from scipy import stats
 
-    v = 100 * np.asarray(values, dtype=float)
-    f = "+.1f" if signed else ".1f"
+    v = scale * np.asarray(values, dtype=float)
+    f = f"{'+' if signed else ''}.{digits}f"
     if len(v) < 2:
         return f"{v.mean():{f}}"
     half = stats.t.ppf(0.975, len(v) - 1) * v.std(ddof=1) / np.sqrt(len(v))
@@ -257,6 +276,77 @@ def summary(roots: list[Path]) -> str:
     return "\n".join(lines) + "\n"
 
 
+#: the label-free baselines of issue 30's search, evaluated once per seed (``--baselines
+#: --baseline-policies ...``); the strongest of them per seed is the one to beat
+LABEL_FREE = ("random", "sweep", "fixed_tour")
+SEARCH_KS = (1, 2, 3, 10)
+
+
+def search_summary(roots: list[Path]) -> str:
+    """Issue 30's table: per variant over the seeds (--root folders) that have it, the
+    selection criterion (the best validation C_diff of the fused decision, on the validation
+    starts) first, then on the evaluation starts the agent's fused accuracy after k actions, and
+    the agent minus the strongest label-free baseline of each seed (of :data:`LABEL_FREE`, the
+    highest fused accuracy after all actions, in the seed's ``baselines`` folder: the same
+    starts), mean [95 % t-interval over seeds]."""
+    from nbv.results import TrainingSummary, load_policy_metrics
+    from nbv.run import RunLayout
+
+    strongest: dict[Path, tuple[str, dict]] = {}
+    for root in roots:
+        files = RunLayout(root / BASELINES).evaluation(AGENT)
+        have = [p for p in LABEL_FREE if files.metrics(p).exists()]
+        if have:
+            fused = {
+                p: load_policy_metrics(files.metrics(p))["accuracy_vs_actions"]["fused"]
+                for p in have
+            }
+            best = max(have, key=lambda p: fused[p][10])
+            strongest[root] = (best, fused[best])
+    lines = [
+        "Mean [95 % t-interval over seeds]; validation: the best fused C_diff on the validation "
+        "starts (what the variant is chosen by); the rest on the evaluation starts, %.",
+        "Strongest label-free baseline per seed: "
+        + ", ".join(f"{r.name}: {b}" for r, (b, _) in strongest.items()),
+        "",
+        "| variant | seeds | validation fused C_diff | "
+        + " | ".join(f"agent fused after {k}" for k in SEARCH_KS)
+        + " | "
+        + " | ".join(f"agent - strongest ({k})" for k in SEARCH_KS)
+        + " | refused | new views |",
+        "|---|---|---|" + "---|" * (2 * len(SEARCH_KS) + 2),
+    ]
+    for name in VARIANTS:
+        agent = AGENTS.get(name, AGENT)
+        runs = [r for r in roots if RunLayout(r / name).evaluation(agent).summary.exists()]
+        if not runs:
+            continue
+        per: dict[str, list[float]] = {}
+        for root in runs:
+            layout = RunLayout(root / name)
+            t = TrainingSummary.load(layout.agent(agent).training)
+            per.setdefault("val", []).append(t.best_validation_fused_cdiff)
+            m = load_policy_metrics(layout.evaluation(agent).metrics("agent"))
+            fused = m["accuracy_vs_actions"]["fused"]
+            for k in SEARCH_KS:
+                per.setdefault(f"f{k}", []).append(fused[k])
+                if root in strongest:
+                    per.setdefault(f"d{k}", []).append(fused[k] - strongest[root][1][k])
+            per.setdefault("refused", []).append(m["refused_actions"])
+            per.setdefault("views", []).append(m["new_views_per_episode"])
+        val = _mean_ci(per["val"], signed=True, scale=1, digits=3)  # C_diff, not %
+        lines.append(
+            f"| {name} | {len(runs)} | {val} | "
+            + " | ".join(_mean_ci(per[f"f{k}"]) for k in SEARCH_KS)
+            + " | "
+            + " | ".join(
+                _mean_ci(per[f"d{k}"], signed=True) if per.get(f"d{k}") else "-" for k in SEARCH_KS
+            )
+            + f" | {_mean_ci(per['refused'])} | {sum(per['views']) / len(per['views']):.1f} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
 def validation_figure(roots: list[Path], out: Path) -> None:
     """Validation mean C_diff vs training steps, one colour per variant, one line per seed
     (--root), from each variant's agents/<agent>/validation.csv."""
@@ -313,6 +403,12 @@ def main() -> int:
         help=f"also evaluate {', '.join(BASELINE_POLICIES)} in --root/{BASELINES} (no agent)",
     )
     ap.add_argument(
+        "--baseline-policies",
+        nargs="+",
+        default=list(BASELINE_POLICIES),
+        help=f"the policies --baselines evaluates (issue 30's search: {' '.join(LABEL_FREE)})",
+    )
+    ap.add_argument(
         "--figure",
         nargs="+",
         type=Path,
@@ -325,7 +421,9 @@ def main() -> int:
         validation_figure(args.figure, args.root / "validation.png")
         text = summary(args.figure)
         (args.root / "summary.md").write_text(text)
-        print(text)
+        search = search_summary(args.figure)
+        (args.root / "search.md").write_text(search)
+        print(text + "\n" + search)
         return 0
     args.root.mkdir(parents=True, exist_ok=True)
     out = args.root / "results.json"
@@ -343,7 +441,14 @@ def main() -> int:
         (args.root / "results.md").write_text(markdown(results))
     if args.baselines:
         print(f"== {BASELINES} ({', '.join(BASELINE_POLICIES)})", flush=True)
-        run_baselines(args.source, args.root, args.preset, args.seed, args.episodes)
+        run_baselines(
+            args.source,
+            args.root,
+            args.preset,
+            args.seed,
+            args.episodes,
+            tuple(args.baseline_policies),
+        )
     print(markdown(results))
     return 0
 

@@ -252,6 +252,13 @@ class EnvConfig:
         "commanded pose (refused, or missed with unreachable=closest), that commanded pose, and "
         "the fraction of the episode left (a time feature); off = the paper's observation",
     )
+    view_memory: bool = _f(
+        False,
+        "add to the observation which parts of the view sphere the episode's fused views cover: "
+        "14 cells (the directions of a cube's faces and corners in the object's frame), 1 where "
+        "a fused view looked at the object from nearest that direction (no ground truth); off = "
+        "the paper's observation",
+    )
     unreachable: Literal["refuse", "closest"] = _f(
         "refuse",
         "a pose the arm cannot reach: refuse = the arm stays, the view is unchanged and the "
@@ -555,6 +562,7 @@ ADDED_KEYS: dict[str, Any] = {
     "scene.camera.window_m": None,
     "env.step_features": None,
     "env.unreachable": None,
+    "env.view_memory": None,
     "env.reward": None,
     "agent.overlap": None,
     "agent.backend": None,

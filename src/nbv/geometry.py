@@ -141,3 +141,25 @@ def sample_poses(
 def transform_points(points: np.ndarray, position: np.ndarray, quat: np.ndarray) -> np.ndarray:
     """World coordinates of body-frame points (N, 3) for a body at ``position``, ``quat``."""
     return np.asarray(points) @ quat_to_matrix(quat).T + np.asarray(position)
+
+
+#: 14 directions on the view sphere: a cube's 6 faces and 8 corners (unit vectors)
+VIEW_CELLS = np.array(
+    [[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]]
+    + [[x, y, z] for x in (1, -1) for y in (1, -1) for z in (1, -1)],
+    dtype=np.float64,
+)
+VIEW_CELLS /= np.linalg.norm(VIEW_CELLS, axis=1, keepdims=True)
+
+
+def view_sphere_coverage(poses: np.ndarray, eye: np.ndarray) -> np.ndarray:
+    """Which of the :data:`VIEW_CELLS` the views from ``poses`` (n, 7: object position and
+    quaternion) cover: (14,) of 0/1, 1 where the direction from the object to the camera at
+    ``eye``, in the object's own frame, is nearest that cell's."""
+    poses = np.asarray(poses, dtype=np.float64).reshape(-1, 7)
+    to_eye = np.asarray(eye, dtype=np.float64) - poses[:, :3]
+    to_eye /= np.linalg.norm(to_eye, axis=1, keepdims=True)
+    local = np.einsum("nji,nj->ni", quat_to_matrix(poses[:, 3:]), to_eye)  # R^T (eye - p)
+    covered = np.zeros(len(VIEW_CELLS))
+    covered[np.argmax(local @ VIEW_CELLS.T, axis=1)] = 1.0
+    return covered

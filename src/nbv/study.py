@@ -301,6 +301,9 @@ def evaluate_agent(cfg: ExperimentConfig, run: Path, agent: str) -> EvalSummary:
         )
     t0 = time.perf_counter()
     env = NextBestViewEnv(acfg, run=run, threads=1)
+    # the baselines command absolute poses: with a delta-mode agent they get an env of their
+    # own that reads actions as poses (the same scene, classifier and starts)
+    base_env = env
     files = layout.evaluation(name)
     classifier_hash = file_sha256(layout.classifier(acfg.env.classifier).best)
     try:
@@ -314,8 +317,12 @@ def evaluate_agent(cfg: ExperimentConfig, run: Path, agent: str) -> EvalSummary:
             inputs: dict[str, Any] = {"classifier_sha256": classifier_hash, "protocol": PROTOCOL}
             if policy_name == "agent":
                 inputs["agent_sha256"] = file_sha256(best)
+            if policy_name != "agent" and base_env is env and acfg.env.action_mode != "absolute":
+                base_env = NextBestViewEnv(
+                    with_overrides(acfg, "env.action_mode=absolute"), run=run, threads=1
+                )
             if policy_name == "fixed_tour":
-                inputs["tour"] = _tour_inputs(acfg, env, classifier_hash)
+                inputs["tour"] = _tour_inputs(acfg, base_env, classifier_hash)
             if files.metrics(policy_name).exists():
                 done, why = _reusable(files, policy_name, inputs)
                 if done is not None:
@@ -333,10 +340,10 @@ def evaluate_agent(cfg: ExperimentConfig, run: Path, agent: str) -> EvalSummary:
             else:
                 kwargs: dict[str, Any] = {}
                 if policy_name == "fixed_tour":
-                    tour = tour or _fixed_tour(acfg, run, name, env, classifier_hash)
+                    tour = tour or _fixed_tour(acfg, run, name, base_env, classifier_hash)
                     kwargs["tour"] = tour
                 policy = BASELINES[policy_name](
-                    env,
+                    base_env,
                     seed=acfg.seed,
                     candidates=e.greedy_candidates,
                     steps=e.steps,
@@ -349,7 +356,8 @@ def evaluate_agent(cfg: ExperimentConfig, run: Path, agent: str) -> EvalSummary:
                 unit="episode",
                 disable=None,
             )
-            rows = rollout(policy, env, starts, e.steps, policy_name, progress=bar.update)
+            policy_env = env if policy_name == "agent" else base_env
+            rows = rollout(policy, policy_env, starts, e.steps, policy_name, progress=bar.update)
             bar.close()
             atomic_write_csv(files.steps(policy_name), rows)
             steps_hash = file_sha256(files.steps(policy_name))
@@ -364,6 +372,8 @@ def evaluate_agent(cfg: ExperimentConfig, run: Path, agent: str) -> EvalSummary:
             results[policy_name] = metrics
     finally:
         env.close()
+        if base_env is not env:
+            base_env.close()
     names = env.scene.object_set.names
     plots.accuracy_vs_actions(
         {p: m["accuracy_vs_actions"] for p, m in results.items()},

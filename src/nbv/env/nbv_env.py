@@ -18,7 +18,14 @@ from nbv.config import ExperimentConfig
 from nbv.env.action_box import ActionBox
 from nbv.env.factory import check_classifier_fits, load_classifier, resolve_env_config
 from nbv.errors import ConfigError
-from nbv.geometry import normalize_quat, quat_angle_deg, quat_multiply, rotvec_to_quat
+from nbv.geometry import (
+    VIEW_CELLS,
+    normalize_quat,
+    quat_angle_deg,
+    quat_multiply,
+    rotvec_to_quat,
+    view_sphere_coverage,
+)
 from nbv.sim.scene import PoseResult, Scene, SceneState, View
 
 #: the constructor's arguments (the keys an RLlib env_config may have)
@@ -107,7 +114,9 @@ class NextBestViewEnv(gym.Env):
     view and each reached, in-view step's) if ``fuse_probabilities``. With ``step_features``, 9
     more: 1 if the last step did not reach its commanded pose (refused, or missed with
     ``unreachable: closest``), that commanded pose (position scaled as above, quaternion), and
-    the fraction of the episode left; so a refused step changes what the agent sees.
+    the fraction of the episode left; so a refused step changes what the agent sees. With
+    ``view_memory``, 14 more: which cells of the view sphere (a cube's faces and corners, in the
+    object's frame) the episode's fused views cover (:func:`nbv.geometry.view_sphere_coverage`).
 
     ## Rewards
     ``reward_scale * C_diff`` (default 10, range [-10, 10]); ``out_of_view_penalty`` (default -10)
@@ -214,15 +223,23 @@ class NextBestViewEnv(gym.Env):
                 np.full(4, -1.0),
                 np.full(extra, -1.0 if e.observation != "deployable" else 0.0),
                 step_lo if e.step_features else [],
+                np.zeros(len(VIEW_CELLS) if e.view_memory else 0),
             ]
         )
         high = np.concatenate(
-            [np.full(3, 2.0), np.ones(4), np.ones(extra), step_hi if e.step_features else []]
+            [
+                np.full(3, 2.0),
+                np.ones(4),
+                np.ones(extra),
+                step_hi if e.step_features else [],
+                np.ones(len(VIEW_CELLS) if e.view_memory else 0),
+            ]
         )
         self.observation_space = spaces.Box(
             low.astype(np.float32), high.astype(np.float32), dtype=np.float32
         )
         self.box = ActionBox(self.scene.box_lo_m, self.scene.box_hi_m)
+        self._eye = np.asarray(self.cfg.scene.camera.eye_m, dtype=np.float64)
         self._episode = -1
         self._episode_start: dict[str, Any] = {}
         self._object = 0
@@ -448,6 +465,8 @@ class NextBestViewEnv(gym.Env):
                 *commanded[3:7],
                 1.0 - self._steps / e.steps_per_episode,
             ]
+        if e.view_memory:
+            extra += list(view_sphere_coverage(np.asarray(self._fused_poses), self._eye))
         return np.concatenate([pos, pose[3:7], extra]).astype(np.float32)
 
     def _get_info(self) -> dict[str, Any]:
