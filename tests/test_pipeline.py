@@ -208,8 +208,11 @@ def test_agent_evaluation_and_report(tiny_run: Path, capsys):
         assert acc["most_confident"] == pytest.approx([v / n for v in confident_ok]), policy
         assert metrics["new_views_per_episode"] == pytest.approx(new_views / n)
         assert metrics["refused_actions"] == pytest.approx(refused / actions)
-    # the tiny classifier's outputs depend on the view: the policies see different things
+    # the tiny classifier's outputs depend on the view: the policies see different things,
+    # and decide differently (with the full frame every policy scored the chance 33.3 %)
     assert len({round(h["cdiff"]["best"], 6) for h in summary["policies"].values()}) >= 5
+    final = {p: round(h["accuracy_fused"], 6) for p, h in summary["policies"].items()}
+    assert len(set(final.values())) >= 2 and max(final.values()) > 0.5, final
     assert summary["policies"]["agent"]["deployable"]
     assert not summary["policies"]["greedy"]["deployable"]
 
@@ -431,6 +434,8 @@ def test_classifier_table_confusion_and_umap(tiny_run: Path, capsys):
     acc = json.loads((tiny_run / "classifiers" / "accuracy.json").read_text())
     assert set(acc["models"]) == {"objects", "robot", "robot_pre"}
     assert acc["models"]["robot_pre"]["robot"]["paper"] == 55.11
+    # above chance (1/3) on its own test set: the tiny preset's hand view shows the object
+    assert acc["models"]["objects"]["objects"]["accuracy"] > 40
     md = (tiny_run / "classifiers" / "accuracy.md").read_text()
     assert "M_pre(S_robot)" in md and "(55.11)" in md
     for model in ("objects", "robot", "robot_pre"):

@@ -1,18 +1,24 @@
-# For tests: 3 classes, 48 px, a few poses and steps. Numbers from it mean nothing, but its
-# classifier's outputs depend on the view (at 32 px and 20 poses they did not), so policies differ.
+# For tests: 3 classes, 48 px, a few poses and steps. Numbers from it mean little, but its
+# classifiers are above chance and their outputs depend on the view, so policies differ and the
+# end-to-end tests can catch a metric bug: the hand view (as quick) shows the object, not the
+# room. With the full frame and 6 epochs every classifier of a tiny study tested at 33.3 %
+# (chance); M(S_objects)'s best validation accuracy over seeds 0, 1, 2 with the hand view was
+# 58 / 50 / 67 % after 6 epochs and 75 / 50 / 83 % after 10 (12 validation images).
 name: tiny
 scene:
   objects:
     count: 3
   camera:
     size_px: 48
+    view: hand
+    window_m: 0.25
 dataset:
   poses: 40
   chunk_size: 16
   workers: 1
 classifier:
   width: 0.5
-  epochs: 6
+  epochs: 10
   batch_size: 8
   bf16: false
 env:
