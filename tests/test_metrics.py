@@ -193,6 +193,21 @@ def test_bootstrap_interval_by_hand():
     lo, hi = bootstrap_ci(np.array([0, 0, 1, 1]), resamples=20000, level=0.5)
     assert (lo, hi) == (0.25, 0.75)
     assert bootstrap_ci(np.array([0, 1, 1]), seed=3) == bootstrap_ci(np.array([0, 1, 1]), seed=3)
+    assert bootstrap_ci(np.array([0.5])) == (0.5, 0.5)  # one episode: no spread
+
+
+def test_bootstrap_interval_is_the_one_of_the_stored_runs():
+    """scipy.stats.bootstrap replaced a hand-written percentile bootstrap (resample indices
+    drawn with rng.integers from the seed, quantiles of the means): the intervals of the runs
+    made before agree to rounding, so stored and new numbers mean the same."""
+    rng = np.random.default_rng(5)
+    for i in range(40):
+        n = int(rng.integers(2, 300))
+        x = rng.choice([-1.0, 0.0, 1.0], n) if i % 2 else (rng.random(n) < 0.6).astype(float)
+        idx = np.random.default_rng(0).integers(0, n, (2000, n))
+        means = x[idx].mean(axis=1)
+        before = (np.quantile(means, 0.025), np.quantile(means, 0.975))
+        assert bootstrap_ci(x) == pytest.approx(before, abs=1e-12)
 
 
 def test_paired_difference_by_hand():

@@ -180,14 +180,25 @@ def bootstrap_ci(
     correct: np.ndarray, resamples: int = 2000, level: float = 0.95, seed: int = 0
 ) -> tuple[float, float]:
     """Percentile bootstrap interval of a mean over episodes (one seed: the spread over start
-    poses, not over training runs)."""
+    poses, not over training runs): ``scipy.stats.bootstrap`` (its resamples are those of the
+    hand-written version before it, drawn from the same seed: the intervals agree to 1e-14,
+    tests/test_metrics.py). One episode has no spread: its interval is its value."""
+    from scipy import stats
+
     correct = np.asarray(correct, dtype=np.float64)
-    if len(correct) == 0:
-        return (float("nan"), float("nan"))
-    idx = np.random.default_rng(seed).integers(0, len(correct), (resamples, len(correct)))
-    means = correct[idx].mean(axis=1)
-    a = (1.0 - level) / 2.0
-    return float(np.quantile(means, a)), float(np.quantile(means, 1.0 - a))
+    if len(correct) < 2:
+        value = float(correct[0]) if len(correct) else float("nan")
+        return (value, value)
+    ci = stats.bootstrap(
+        (correct,),
+        np.mean,
+        n_resamples=resamples,
+        confidence_level=level,
+        method="percentile",
+        rng=np.random.default_rng(seed),
+        vectorized=True,
+    ).confidence_interval
+    return float(ci.low), float(ci.high)
 
 
 def accuracy_ci_vs_actions(ep: Episodes) -> dict[str, list[list[float]]]:
