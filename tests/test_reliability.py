@@ -783,3 +783,80 @@ def test_a_kill_between_a_checkpoint_and_its_record_leaves_one_that_loads(
     ckpt._verify(path, path.read_bytes())  # the old or the new checkpoint, accepted either way
     w = torch.load(path, weights_only=True)["w"]
     assert torch.equal(w, torch.ones(2) if killed_at == 3 else torch.zeros(2))
+
+
+def test_a_damaged_accuracy_json_is_named_and_rebuilt(tiny_run: Path, tmp_path: Path, capsys):
+    """classifiers/accuracy.json damaged after the classifiers' evaluation: the report printed
+    accuracy.md whatever accuracy.json held. Now the report reads the record, checked: a damaged
+    one is one line naming it and the command that rebuilds it, which works when run; numbers
+    of a checkpoint that changed since are marked."""
+    run = tmp_path / "run"
+    for sub in ("images", "classifiers"):
+        shutil.copytree(tiny_run / sub, run / sub)
+    shutil.copy(tiny_run / "config.yaml", run / "config.yaml")
+    assert main(["classifier", "evaluate", "--run", str(run)]) == 0
+    accuracy = run / "classifiers" / "accuracy.json"
+    good = json.loads(accuracy.read_text())
+    assert set(good["checkpoint_sha256"]) == {"objects"}
+    for damage in (
+        b"\x8f\x00 random bytes",
+        b'{"preset": "tiny"}',
+        json.dumps({**good, "models": {"objects": {"objects": {"accuracy": "high"}}}}).encode(),
+    ):
+        accuracy.write_bytes(damage)
+        capsys.readouterr()
+        assert main(["report", "--run", str(run)]) == 2
+        err = capsys.readouterr().err
+        assert "accuracy.json" in err and len(err.strip().splitlines()) == 1
+        assert f"nbv classifier evaluate --run {run}" in err
+    assert main(["classifier", "evaluate", "--run", str(run)]) == 0  # the advice, followed
+    assert main(["report", "--run", str(run)]) == 0
+    report = (run / "report.md").read_text()
+    assert "M(S_objects) |" in report and "older checkpoint" not in report
+    accuracy.write_text(json.dumps({**good, "checkpoint_sha256": {"objects": "0" * 64}}))
+    assert main(["report", "--run", str(run)]) == 0
+    assert "older checkpoint of M(S_objects)" in (run / "report.md").read_text()
+
+
+_STAGES_SCRIPT = """
+import sys, time
+from pathlib import Path
+
+def work(cfg, run, task):
+    from tqdm import tqdm
+    bar = tqdm(total=10, desc=task.arg)  # a stage's progress bar, as every long stage has
+    (Path(run) / f"started-{task.arg}").write_text("")
+    time.sleep(120)
+
+if __name__ == "__main__":
+    from nbv.config import load_config
+    from nbv.study import Task, run_tasks
+    try:
+        run_tasks(load_config("tiny"), Path(sys.argv[1]), [Task("agent", "a"), Task("agent", "b")], 2, work)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        sys.exit(130)
+"""
+
+
+def test_ctrl_c_under_two_jobs_leaves_no_leaked_semaphores(tmp_path: Path):
+    """Ctrl-C (SIGINT to the process group) while two stage workers show progress bars: the
+    workers were stopped holding tqdm's multiprocessing lock and Python's resource_tracker
+    warned "There appear to be 2 leaked semaphore objects" after "interrupted"."""
+    script = tmp_path / "stages.py"
+    script.write_text(_STAGES_SCRIPT)
+    proc = subprocess.Popen(
+        [sys.executable, str(script), str(tmp_path)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,  # its own group, as a terminal's foreground job
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
+    t0 = time.monotonic()
+    while len(list(tmp_path.glob("started-*"))) < 2 and time.monotonic() - t0 < 120:
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130 and "interrupted" in err
+    assert "leaked" not in err and "resource_tracker" not in err, err

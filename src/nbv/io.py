@@ -173,14 +173,14 @@ def atomic_save_with(path: Path | str, writer: Callable[[Path], None]) -> None:
         raise
 
 
-def read_json(path: Path | str, what: str = "file") -> Any:
+def read_json(path: Path | str, what: str = "file", advice: str = "delete it and rerun") -> Any:
     path = Path(path)
     try:
         return json.loads(path.read_text())
     except FileNotFoundError:
         raise DataError(f"{what} {str(path)!r} does not exist") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise DataError(f"{what} {str(path)!r} is corrupted ({exc}); delete it and rerun") from None
+        raise DataError(f"{what} {str(path)!r} is corrupted ({exc}); {advice}") from None
 
 
 def load_npy(path: Path | str, mmap: bool = True) -> np.ndarray:
@@ -220,8 +220,14 @@ class JsonRecord:
         return data
 
     @classmethod
-    def load(cls: type[_R], path: Path | str) -> _R:
-        data = cls.upgrade(read_json(path, cls.WHAT))
+    def check(cls, data: dict[str, Any]) -> bool:
+        """Whether the fields' values are well formed (a record with nested content overrides
+        this; the fields' names are checked by :meth:`load` already)."""
+        return True
+
+    @classmethod
+    def load(cls: type[_R], path: Path | str, advice: str = "delete it and rerun") -> _R:
+        data = cls.upgrade(read_json(path, cls.WHAT, advice))
         fields = dataclasses.fields(cls)  # type: ignore[arg-type]
         needed = {
             f.name
@@ -232,8 +238,9 @@ class JsonRecord:
             not isinstance(data, dict)
             or not needed <= set(data)
             or not set(data) <= {f.name for f in fields}
+            or not cls.check(data)
         ):
-            raise DataError(f"{cls.WHAT} {str(path)!r} is damaged; delete it and rerun")
+            raise DataError(f"{cls.WHAT} {str(path)!r} is damaged; {advice}")
         return cls(**data)
 
 

@@ -96,6 +96,29 @@ class ClassifierAccuracy(JsonRecord):
     width: float
     #: model -> test set -> {"accuracy", "per_class", "n_test", "paper"}
     models: dict[str, dict[str, dict[str, Any]]]
+    #: model -> the SHA-256 of the best.pt the numbers are of (files before it: none)
+    checkpoint_sha256: dict[str, str] = field(default_factory=dict)
+
+    @classmethod
+    def check(cls, data: dict[str, Any]) -> bool:
+        def number(v: Any) -> bool:
+            return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+        models, hashes = data.get("models"), data.get("checkpoint_sha256", {})
+        return (
+            isinstance(models, dict)
+            and all(m in MODEL_LABELS and isinstance(e, dict) for m, e in models.items())
+            and all(
+                s in ("objects", "robot")
+                and isinstance(v, dict)
+                and number(v.get("accuracy"))
+                and number(v.get("paper"))
+                for e in models.values()
+                for s, v in e.items()
+            )
+            and isinstance(hashes, dict)
+            and all(isinstance(h, str) for h in hashes.values())
+        )
 
     def markdown(self) -> str:
         """``classifiers/accuracy.md``: the paper's Table I with ours beside it."""

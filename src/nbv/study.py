@@ -16,7 +16,7 @@ import numpy as np
 from nbv import paper
 from nbv.config import OBSERVATIONS, ExperimentConfig, agent_folder_name, with_overrides
 from nbv.errors import ConfigError, DataError
-from nbv.io import atomic_write_csv, atomic_write_json, atomic_write_text
+from nbv.io import atomic_write_csv, atomic_write_json, atomic_write_text, file_sha256
 from nbv.paper import MODEL_LABELS
 from nbv.results import (
     RENAMED,
@@ -127,10 +127,12 @@ def evaluate_classifiers(cfg: ExperimentConfig, run: Path) -> ClassifierAccuracy
     sets = {s: load_image_set(run, s, cfg) for s in ("objects", "robot") if s in cfg.dataset.sets}
     layout = RunLayout(run)
     models: dict[str, dict[str, dict[str, Any]]] = {}
+    hashes: dict[str, str] = {}
     for model in MODEL_TRAIN_SET:
         ckpt = layout.classifier(model).best
         if not ckpt.exists():
             continue
+        hashes[model] = file_sha256(ckpt)
         predictor = Predictor.from_checkpoint(ckpt, device=cfg.classifier.device, inference="fp32")
         entry: dict[str, Any] = {}
         for set_name, data in sets.items():
@@ -183,6 +185,7 @@ def evaluate_classifiers(cfg: ExperimentConfig, run: Path) -> ClassifierAccuracy
         window_m=cfg.scene.camera.window_used_m,
         width=cfg.classifier.width,
         models=models,
+        checkpoint_sha256=hashes,
     )
     results.to_json(layout.accuracy_json)
     atomic_write_text(layout.accuracy_md, results.markdown())
@@ -243,7 +246,6 @@ def _reusable(files: Any, policy: str, inputs: dict[str, Any]) -> tuple[dict[str
     metrics.json is damaged, was computed from other checkpoints or another protocol, or its
     steps.csv (what the metrics were computed from, hashed in them) is missing or damaged.
     Each is rebuilt by evaluating again."""
-    from nbv.io import file_sha256
 
     try:
         done = load_policy_metrics(files.metrics(policy))
@@ -286,7 +288,6 @@ def evaluate_agent(cfg: ExperimentConfig, run: Path, agent: str) -> EvalSummary:
     from nbv.evaluate import plots
     from nbv.evaluate.metrics import evaluate_episodes, to_episodes
     from nbv.evaluate.rollout import rollout
-    from nbv.io import file_sha256
     from nbv.policies import BASELINES, DESCRIPTIONS, knowledge
 
     name, acfg = agent_config(cfg, agent)
@@ -676,7 +677,9 @@ def run_tasks(
     running: dict[Future[None], Task] = {}
     # spawn, not fork: the parent has torch's thread pools; the workers are not daemons, so an
     # agent with agent.n_envs > 1 can start its own environment processes
-    pool = ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"))
+    pool = ProcessPoolExecutor(
+        jobs, mp_context=multiprocessing.get_context("spawn"), initializer=_worker_init
+    )
     try:
         while pending or running:
             for task in ready_tasks(pending, done, known):
@@ -695,6 +698,17 @@ def run_tasks(
         _stop_workers(pool)
         raise
     pool.shutdown()
+
+
+def _worker_init() -> None:
+    """A worker's progress bars share a thread lock, not tqdm's default multiprocessing one: a
+    worker stopped by :func:`_stop_workers` cannot release a semaphore, and each left
+    ``resource_tracker: There appear to be N leaked semaphore objects`` after "interrupted"."""
+    import threading
+
+    from tqdm import tqdm
+
+    tqdm.set_lock(threading.RLock())
 
 
 def _stop_workers(pool: Any) -> None:

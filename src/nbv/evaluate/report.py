@@ -323,6 +323,31 @@ def _refusal_rows(per_run: _PerRun, over: str) -> list[str]:
     ]
 
 
+def classifier_table(run: Path) -> list[str]:
+    """The classifiers' test accuracy from ``classifiers/accuracy.json``, read checked (a damaged
+    file is a one-line error that says how to rebuild it), with a line naming any model whose
+    checkpoint changed since the numbers were computed."""
+    from nbv.io import file_sha256
+    from nbv.results import ClassifierAccuracy
+
+    layout = RunLayout(run)
+    again = f"rerun `nbv classifier evaluate --run {run}` (or `nbv reproduce`) to rebuild it"
+    record = ClassifierAccuracy.load(layout.accuracy_json, advice=again)
+    out = [record.markdown().strip(), ""]
+    stale = [
+        MODEL_LABELS[m]
+        for m, h in record.checkpoint_sha256.items()
+        if not layout.classifier(m).best.exists() or file_sha256(layout.classifier(m).best) != h
+    ]
+    if stale:
+        out += [
+            f"**These numbers are of an older checkpoint of {', '.join(stale)}** (its best.pt "
+            f"changed since): {again.replace(' to rebuild it', '')}.",
+            "",
+        ]
+    return out
+
+
 def build_markdown(run: Path, seeds: list[Path] | None = None) -> str:
     import yaml
 
@@ -343,10 +368,9 @@ def build_markdown(run: Path, seeds: list[Path] | None = None) -> str:
     ]
     if summaries:  # the comparison that matters comes first; the paper's tables follow
         out += headline(summaries)
-    acc = layout.accuracy_md
     out += ["## 1. Classifiers (paper Table I)", ""]
-    if acc.exists():
-        out += [acc.read_text().strip(), ""]
+    if layout.accuracy_json.exists():
+        out += classifier_table(run)
         figures = [
             (
                 f"{MODEL_LABELS[model]} on the {s} test set: {kind}",
