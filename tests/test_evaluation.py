@@ -340,3 +340,31 @@ def test_the_seed_table_names_the_strongest_label_free_baseline_over_the_runs(tm
     rows = [line for line in table if line.startswith("| a5 |")]
     # +10, +20, +5 points: mean +11.7, the t-interval over 3 runs reaches below zero
     assert rows == ["| a5 | fixed_tour | 3 | +10.0, +20.0, +5.0: +11.7 [-7.3, +30.6] |"]
+
+
+def test_a_delta_mode_agent_is_evaluated_beside_the_baselines(tiny_run, tmp_path):
+    """With env.action_mode=delta the baselines raised "baselines command absolute poses" in
+    the middle of the evaluation; now they get an env of their own that reads poses, on the
+    same start poses as the agent."""
+    import csv
+    import shutil
+
+    from nbv.cli import main
+    from nbv.run import open_run
+
+    run, _ = open_run(
+        tmp_path / "delta",
+        "tiny",
+        ["env.action_mode=delta", "eval.policies=[agent, random, sweep]"],
+    )
+    for sub in ("images", "classifiers"):
+        shutil.copytree(tiny_run / sub, run / sub)
+    assert main(["agent", "train", "--agent", "agent4", "--run", str(run)]) == 0
+    assert main(["evaluate", "--agent", "agent4", "--run", str(run)]) == 0
+    starts = {}
+    for policy in ("agent", "random", "sweep"):
+        with (run / "eval" / "agent4" / policy / "steps.csv").open() as fh:
+            starts[policy] = [
+                (r["object"], r["x"], r["qw"]) for r in csv.DictReader(fh) if r["step"] == "0"
+            ]
+    assert starts["agent"] == starts["random"] == starts["sweep"]
