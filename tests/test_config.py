@@ -251,18 +251,28 @@ def test_a_config_stored_before_a_key_was_added_is_complete(tmp_path: Path):
     values that give the earlier behaviour; any other lost key is still refused."""
     import yaml
 
-    from nbv.config import ADDED_KEYS, selection_metric, to_dict, with_overrides
+    from nbv.config import (
+        ADDED_KEYS,
+        ExperimentConfig,
+        selection_metric,
+        to_dict,
+        with_overrides,
+    )
 
     run, cfg = open_run(tmp_path / "r", "tiny", ["env.reward=fused_gain"])
     assert selection_metric(cfg) == "fused_cdiff"  # a new run: picked by what it is paid for
     data = yaml.safe_load((run / "config.yaml").read_text())
+    defaults = to_dict(ExperimentConfig())
     for key in ADDED_KEYS:
         if key == "env.reward":  # kept: a fused_gain run of a version before agent.select_by
             continue
         section, *rest = key.split(".")
-        node = data[section]
+        node, default = data[section], defaults[section]
         for part in rest[:-1]:
-            node = node[part]
+            node, default = node[part], default[part]
+        # a folder made before the key had its default (the tiny preset sets the hand view)
+        if ADDED_KEYS[key] is None and node[rest[-1]] != default[rest[-1]]:
+            continue
         del node[rest[-1]]
     (run / "config.yaml").write_text(yaml.safe_dump(data))
     # the defaults, but agent.select_by: before it, agents were picked by the per-view C_diff;
