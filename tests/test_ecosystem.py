@@ -103,8 +103,8 @@ def test_an_env_made_from_a_run_uses_the_runs_config_and_refuses_other_images(
     other = 32 if size != 32 else 48
     with pytest.raises(ConfigError, match=rf"size_px: {other} px, .* trained on {size} px images"):
         NextBestViewEnv(run=tiny_run, overrides=[f"scene.camera.size_px={other}"])
-    with pytest.raises(ConfigError, match="scene.camera.view: the env renders the hand view"):
-        NextBestViewEnv(run=tiny_run, overrides=["scene.camera.view=hand"])
+    with pytest.raises(ConfigError, match="scene.camera.view: the env renders the full frame"):
+        NextBestViewEnv(run=tiny_run, overrides=["scene.camera.view=full"])  # tiny: the hand view
     with pytest.raises(ConfigError, match="scene.objects: 18 objects, but the run's classifier"):
         NextBestViewEnv("quick", run=tiny_run, overrides=[f"scene.camera.size_px={size}"])
 

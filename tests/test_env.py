@@ -263,7 +263,10 @@ def test_view_memory_marks_the_cells_of_the_fused_views(fake_classifier):
 
 
 def test_unreachable_closest_moves_to_the_closest_pose_and_counts_its_view(fake_classifier):
-    env = make(fake_classifier, "scene.mode=robot", "env.unreachable=closest")
+    # the full frame: in the tiny preset's hand view the closest pose is out of view here
+    env = make(
+        fake_classifier, "scene.mode=robot", "env.unreachable=closest", "scene.camera.view=full"
+    )
     _, info0 = env.reset(seed=0)
     before = env.view_image
     _, r, _, _, info = env.step(np.array(UNREACHABLE))

@@ -797,7 +797,8 @@ def test_a_damaged_accuracy_json_is_named_and_rebuilt(tiny_run: Path, tmp_path: 
     assert main(["classifier", "evaluate", "--run", str(run)]) == 0
     accuracy = run / "classifiers" / "accuracy.json"
     good = json.loads(accuracy.read_text())
-    assert set(good["checkpoint_sha256"]) == {"objects"}
+    trained = {p.parent.name for p in (run / "classifiers").glob("*/best.pt")}
+    assert set(good["checkpoint_sha256"]) == trained and "objects" in trained
     for damage in (
         b"\x8f\x00 random bytes",
         b'{"preset": "tiny"}',
