@@ -21,6 +21,17 @@ Since issue 28 ``random`` and ``sweep`` check each pose with the arm's IK before
 before compares with the blind ones, a new root with the checked ones (the env's
 ``new_view_min_*`` keys in each variant's config.yaml say which).
 
+Issue 30's search (one root per seed; the label-free baselines once per seed in its
+``baselines`` folder; then search.md: the variants by validation fused C_diff, and the agent
+minus each seed's strongest label-free baseline):
+
+  OMP_NUM_THREADS=1 .venv/bin/python tools/agent_variants.py --source runs/q0 --preset quick \
+      --root runs/i30q/s100 --steps 8000 --episodes 5 --seed 100 \
+      --variants preset gain gain+belief gain+belief+memory gain+belief+memory+closest \
+      gain+belief+memory+delta --baselines --baseline-policies random sweep fixed_tour
+  .venv/bin/python tools/agent_variants.py --source runs/q0 --root runs/i30q \
+      --figure runs/i30q/s100 runs/i30q/s101 runs/i30q/s102
+
 Resumable: a variant whose training or evaluation is done is not redone (the stages resume).
 Writes results.json and results.md under --root.
 """
@@ -243,6 +254,8 @@ def summary(roots: list[Path]) -> str:
         if not runs:
             continue
         for policy in policies:
+            if not all(RunLayout(r).evaluation(agent).metrics(policy).exists() for r in runs):
+                continue  # a baseline this search did not evaluate
             per: dict[str, list[float]] = {}
             for run in runs:
                 files = RunLayout(run).evaluation(agent)
