@@ -360,9 +360,10 @@ def search_summary(roots: list[Path]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def validation_figure(roots: list[Path], out: Path) -> None:
-    """Validation mean C_diff vs training steps, one colour per variant, one line per seed
-    (--root), from each variant's agents/<agent>/validation.csv."""
+def validation_figure(roots: list[Path], out: Path, column: str = "mean_cdiff") -> None:
+    """Validation ``column`` (mean_cdiff: per view; fused_cdiff: the fused decision's, issue
+    30's criterion) vs training steps, one colour per variant, one line per seed (--root), from
+    each variant's agents/<agent>/validation.csv."""
     import csv
 
     import matplotlib
@@ -383,7 +384,7 @@ def validation_figure(roots: list[Path], out: Path) -> None:
                 rows = list(csv.DictReader(fh))
             ax.plot(
                 [int(r["step"]) for r in rows],
-                [float(r["mean_cdiff"]) for r in rows],
+                [float(r[column]) for r in rows],
                 color=colours[name],
                 marker="o",
                 ms=3,
@@ -392,7 +393,11 @@ def validation_figure(roots: list[Path], out: Path) -> None:
             )
             seen.add(name)
     ax.set_xlabel("training steps")
-    ax.set_ylabel("validation mean C_diff (per view)")
+    ax.set_ylabel(
+        "validation mean C_diff (per view)"
+        if column == "mean_cdiff"
+        else "validation C_diff of the fused decision"
+    )
     ax.set_title(f"{AGENT} (paper_obs+fused_reward: agent5), one line per seed", fontsize=9)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
@@ -432,6 +437,7 @@ def main() -> int:
     if args.figure:
         args.root.mkdir(parents=True, exist_ok=True)
         validation_figure(args.figure, args.root / "validation.png")
+        validation_figure(args.figure, args.root / "validation_fused.png", "fused_cdiff")
         text = summary(args.figure)
         (args.root / "summary.md").write_text(text)
         search = search_summary(args.figure)
@@ -453,7 +459,7 @@ def main() -> int:
         out.write_text(json.dumps(results, indent=1))
         (args.root / "results.md").write_text(markdown(results))
     if args.baselines:
-        print(f"== {BASELINES} ({', '.join(BASELINE_POLICIES)})", flush=True)
+        print(f"== {BASELINES} ({', '.join(args.baseline_policies)})", flush=True)
         run_baselines(
             args.source,
             args.root,
