@@ -24,6 +24,20 @@ classifier:
   # seeds; this, 42.6 %: docs/CLASSIFIER.md)
   finetune_epochs: 10
   finetune_lr_step_epochs: 8
+# The agents' env: chosen by issue 30's search at this preset (docs/RESULTS.md, "What makes the
+# deployable agent learn"), on the validation starts only, over five search seeds (100-104):
+# paid for what a view adds to the fused decision (fused_gain; the label in the reward only),
+# observing the fused belief, the last step (refused? the time left) and which sides of the
+# object were seen (view_memory), commanding a turn and shift relative to the current pose
+# (delta). Validation fused C_diff +0.424 against +0.224 for the paper's env (cdiff reward,
+# per-view probabilities, absolute poses). `--set env.reward=cdiff --set env.action_mode=absolute
+# ...` gives the paper's.
+env:
+  reward: fused_gain
+  fuse_probabilities: true
+  step_features: true
+  view_memory: true
+  action_mode: delta
 agent:
   total_steps: 8000
   learning_starts: 1000
