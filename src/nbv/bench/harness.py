@@ -520,7 +520,9 @@ def run_bench(
     ``overrides``: KEY=VALUE on top of ``config``, as ``--set``."""
     import tempfile
 
-    cfg = load_config(config, list(overrides))
+    # the env benchmarks' actions (uniform, reachable) are poses: a preset with delta actions
+    # (quick) is measured with them read as poses
+    cfg = with_overrides(load_config(config, list(overrides)), "env.action_mode=absolute")
     if quick:
         cfg = with_overrides(cfg, "scene.objects.count=3", "dataset.chunk_size=16")
     reps = 5 if quick else 50
