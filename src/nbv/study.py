@@ -246,7 +246,6 @@ def _reusable(files: Any, policy: str, inputs: dict[str, Any]) -> tuple[dict[str
     metrics.json is damaged, was computed from other checkpoints or another protocol, or its
     steps.csv (what the metrics were computed from, hashed in them) is missing or damaged.
     Each is rebuilt by evaluating again."""
-
     try:
         done = load_policy_metrics(files.metrics(policy))
     except DataError:
