@@ -24,12 +24,18 @@ from nbv.errors import DataError
 NBV = [sys.executable, "-m", "nbv.cli"]
 
 
-def _agent_run(tiny_run: Path, tmp_path: Path) -> Path:
-    """A copy of the tiny run with agent4 trained (60 steps, checkpoints at 30 and 60)."""
+def _copy_run(tiny_run: Path, tmp_path: Path) -> Path:
+    """A copy of the tiny run's config, image sets and classifiers in ``tmp_path / "run"``."""
     run = tmp_path / "run"
     for sub in ("images", "classifiers"):
         shutil.copytree(tiny_run / sub, run / sub)
     shutil.copy(tiny_run / "config.yaml", run / "config.yaml")
+    return run
+
+
+def _agent_run(tiny_run: Path, tmp_path: Path) -> Path:
+    """A copy of the tiny run with agent4 trained (60 steps, checkpoints at 30 and 60)."""
+    run = _copy_run(tiny_run, tmp_path)
     assert main(["agent", "train", "--agent", "agent4", "--run", str(run)]) == 0
     return run
 
@@ -307,10 +313,7 @@ def test_damaged_image_chunk_advice_works(tiny_run: Path, tmp_path: Path, capsys
 def test_a_deleted_best_checkpoint_is_restored_from_last(tiny_run: Path, tmp_path: Path, capsys):
     import torch
 
-    run = tmp_path / "run"
-    for sub in ("images", "classifiers"):
-        shutil.copytree(tiny_run / sub, run / sub)
-    shutil.copy(tiny_run / "config.yaml", run / "config.yaml")
+    run = _copy_run(tiny_run, tmp_path)
     best = run / "classifiers" / "objects" / "best.pt"
     before = torch.load(best, weights_only=True)["model"]
     best.write_bytes(best.read_bytes()[:100])  # truncated: the error says to delete it
@@ -567,10 +570,7 @@ def test_a_classifier_checkpoint_with_changed_bytes_is_refused(
     from nbv.classifier import Predictor
     from nbv.classifier.checkpoint import hash_record
 
-    run = tmp_path / "run"
-    for sub in ("images", "classifiers"):
-        shutil.copytree(tiny_run / sub, run / sub)
-    shutil.copy(tiny_run / "config.yaml", run / "config.yaml")
+    run = _copy_run(tiny_run, tmp_path)
     best = run / "classifiers" / "objects" / "best.pt"
     good = best.read_bytes()
     record = hash_record(best).read_text()
@@ -790,10 +790,7 @@ def test_a_damaged_accuracy_json_is_named_and_rebuilt(tiny_run: Path, tmp_path: 
     accuracy.md whatever accuracy.json held. Now the report reads the record, checked: a damaged
     one is one line naming it and the command that rebuilds it, which works when run; numbers
     of a checkpoint that changed since are marked."""
-    run = tmp_path / "run"
-    for sub in ("images", "classifiers"):
-        shutil.copytree(tiny_run / sub, run / sub)
-    shutil.copy(tiny_run / "config.yaml", run / "config.yaml")
+    run = _copy_run(tiny_run, tmp_path)
     assert main(["classifier", "evaluate", "--run", str(run)]) == 0
     accuracy = run / "classifiers" / "accuracy.json"
     good = json.loads(accuracy.read_text())
