@@ -307,6 +307,10 @@ def evaluate_agent(cfg: ExperimentConfig, run: Path, agent: str) -> EvalSummary:
     files = layout.evaluation(name)
     classifier_hash = file_sha256(layout.classifier(acfg.env.classifier).best)
     try:
+        if acfg.env.action_mode != "absolute" and any(p != "agent" for p in e.policies):
+            base_env = NextBestViewEnv(
+                with_overrides(acfg, "env.action_mode=absolute"), run=run, threads=1
+            )
         starts = validation_starts(
             evaluation_starts_config(acfg), env.n_classes, layout.eval_starts(acfg.scene.mode)
         )
@@ -317,10 +321,6 @@ def evaluate_agent(cfg: ExperimentConfig, run: Path, agent: str) -> EvalSummary:
             inputs: dict[str, Any] = {"classifier_sha256": classifier_hash, "protocol": PROTOCOL}
             if policy_name == "agent":
                 inputs["agent_sha256"] = file_sha256(best)
-            if policy_name != "agent" and base_env is env and acfg.env.action_mode != "absolute":
-                base_env = NextBestViewEnv(
-                    with_overrides(acfg, "env.action_mode=absolute"), run=run, threads=1
-                )
             if policy_name == "fixed_tour":
                 inputs["tour"] = _tour_inputs(acfg, base_env, classifier_hash)
             if files.metrics(policy_name).exists():
