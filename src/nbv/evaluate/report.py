@@ -331,8 +331,8 @@ def classifier_table(run: Path) -> list[str]:
     from nbv.results import ClassifierAccuracy
 
     layout = RunLayout(run)
-    again = f"rerun `nbv classifier evaluate --run {run}` (or `nbv reproduce`) to rebuild it"
-    record = ClassifierAccuracy.load(layout.accuracy_json, advice=again)
+    again = f"rerun `nbv classifier evaluate --run {run}` (or `nbv reproduce`)"
+    record = ClassifierAccuracy.load(layout.accuracy_json, advice=f"{again} to rebuild it")
     out = [record.markdown().strip(), ""]
     stale = [
         MODEL_LABELS[m]
@@ -342,7 +342,7 @@ def classifier_table(run: Path) -> list[str]:
     if stale:
         out += [
             f"**These numbers are of an older checkpoint of {', '.join(stale)}** (its best.pt "
-            f"changed since): {again.replace(' to rebuild it', '')}.",
+            f"changed since): {again}.",
             "",
         ]
     return out
