@@ -32,9 +32,38 @@ def fake_classifier() -> FakeClassifier:
 def tiny_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A run folder with the tiny preset's image sets and M(S_objects) trained (a few seconds)."""
     from nbv.run import open_run
-    from nbv.study import generate_dataset, train_model
+    from nbv.stages.classifiers import train_model
+    from nbv.stages.images import generate_dataset
 
     run, cfg = open_run(tmp_path_factory.mktemp("runs") / "tiny", "tiny")
     generate_dataset(cfg, run)
     train_model(cfg, run, "objects")
     return run
+
+
+def policy_headline(**values: object) -> dict[str, object]:
+    """A policy's summary headline (``results.PolicyHeadline`` fields) for hand-made summaries:
+    neutral values, with ``values`` on top."""
+    final = values.get("accuracy_fused", 0.5)
+    base: dict[str, object] = {
+        "description": "a test policy",
+        "knows": {
+            "label_in_observation": False,
+            "label_in_choice": False,
+            "simulator_look_ahead": False,
+        },
+        "deployable": True,
+        "new_views_per_episode": 1.0,
+        "refused_actions": 0.0,
+        "out_of_view_actions": 0.0,
+        "renders_per_episode": 1.0,
+        "classifier_calls_per_episode": 1.0,
+        "accuracy_start_view": final,
+        "accuracy_best_pose_oracle": final,
+        "cdiff": {"start": 0.0, "first": 0.0, "best": 0.0},
+        "conf_true": {"start": 0.0, "first": 0.0, "best": 0.0},
+        "accuracy_most_confident": final,
+        "accuracy_fused": final,
+        "accuracy_fused_ci95": [None, None],
+    }
+    return {**base, **values}

@@ -238,7 +238,7 @@ def test_long_stream_names_that_share_16_bytes_are_two_streams():
 
 
 def test_an_agent_name_with_another_suffix_names_the_agent(tmp_path: Path):
-    from nbv.study import agent_config
+    from nbv.stages.agents import agent_config
 
     cfg = load_config("tiny")
     with pytest.raises(ConfigError, match=r"--agent: invalid value 'agent4-\.\./\.\./x'"):
@@ -335,11 +335,12 @@ def test_a_folder_of_another_tool_is_not_taken_over(tmp_path: Path):
     assert not (other / "config.yaml").exists()
 
 
-def test_eval_policy_names_are_the_baselines_and_the_agent():
-    from nbv.config import EVAL_POLICIES
-    from nbv.policies import BASELINES
+def test_eval_policies_default_is_the_registry():
+    from nbv.config import EvalConfig
+    from nbv.policies import POLICIES, policy_names
 
-    assert set(EVAL_POLICIES) == {"agent", *BASELINES}
+    assert EvalConfig().policies == policy_names() == tuple(POLICIES)
+    assert policy_names()[0] == "agent"  # the order the report shows them in
 
 
 def test_round_trip_through_yaml():
@@ -352,7 +353,7 @@ def test_round_trip_through_yaml():
 
 
 def test_deployable_agent_variants():
-    from nbv.study import agent_config
+    from nbv.stages.agents import agent_config
 
     base = load_config("quick")
     name, cfg = agent_config(base, "agent5", "deployable")
@@ -372,7 +373,7 @@ def test_numeric_entropy_settings_are_accepted():
 
 
 def test_reproduce_agent_names_follow_the_folder_naming_rule():
-    from nbv.study import agent_config
+    from nbv.stages.agents import agent_config
 
     # agent4-paper is the folder agent4 (paper is the run's observation)
     cfg = load_config("tiny", ["reproduce.agents=[agent4-paper, agent5-paper]"])
@@ -426,7 +427,7 @@ def test_every_command_takes_the_same_config_flags():
             yield from leaves(sub, (*path, name))
 
     for name, p in leaves(build_parser()):
-        if name == "config keys":  # lists every key of the schema: no config to pick
+        if name in ("config keys", "config policies"):  # the schema, the registry: no config
             continue
         flags = {o: a.dest for a in p._actions for o in a.option_strings}
         assert flags.get("--config") == "config", name

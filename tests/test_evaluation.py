@@ -7,12 +7,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from conftest import policy_headline
 from nbv.classifier.metrics import fuse_probabilities
 from nbv.config import load_config
 from nbv.env import NextBestViewEnv
 from nbv.evaluate.metrics import evaluate_episodes, to_episodes
 from nbv.evaluate.rollout import rollout
-from nbv.policies import BASELINES, knowledge
+from nbv.policies import POLICIES, knowledge
 
 
 @pytest.fixture
@@ -98,7 +99,7 @@ def test_a_step_after_look_ahead_executes_the_scored_solution(robot_env, fake_cl
 @pytest.mark.parametrize("name", ["greedy", "greedy_fused", "oracle"])
 def test_look_ahead_baselines_execute_what_they_scored(robot_env, name):
     env = robot_env
-    policy = BASELINES[name](env, seed=0, candidates=4, steps=4)
+    policy = POLICIES[name](env, seed=0, candidates=4, steps=4)
     starts = _starts(env, 1)
     scored, fused_before = [], []
     predict = policy.predict
@@ -159,7 +160,7 @@ def test_refused_steps_are_no_new_views_and_policies_differ(robot_env):
     starts = _starts(env, 2)
     metrics = {}
     for name in ("start_only", "random", "sweep", "random_blind", "sweep_blind"):
-        rows = rollout(BASELINES[name](env, seed=0, steps=4), env, starts, 4, name)
+        rows = rollout(POLICIES[name](env, seed=0, steps=4), env, starts, 4, name)
         ep = to_episodes(_table(rows))
         metrics[name] = evaluate_episodes(ep, env.n_classes)
         for prev, row in zip(rows, rows[1:], strict=False):
@@ -205,7 +206,7 @@ def test_random_baseline_draws_poses_with_the_scene_sampler(fake_classifier, sam
     cfg = load_config("tiny", ["scene.mode=objects", f"scene.rotation_sampler={sampler}"])
     env = NextBestViewEnv(cfg, classifier=fake_classifier)
     try:
-        policy = BASELINES["random_blind"](env, seed=5)
+        policy = POLICIES["random_blind"](env, seed=5)
         actions = np.array([policy.next_action() for _ in range(4000)])
         poses = np.array([env.action_to_pose(a.astype(np.float64)) for a in actions])
         assert np.all(poses[:, :3] >= env.scene.box_lo_m - 1e-6)
@@ -254,7 +255,7 @@ def _fake_evaluation(
         episodes_per_object=1,
         steps=len(next(iter(curves.values()))) - 1,
         greedy_candidates=2,
-        policies={p: {} for p in curves},
+        policies={p: policy_headline(accuracy_fused_vs_actions=c) for p, c in curves.items()},
         agent_minus_policy_fused={},
     ).to_json(files.summary)
 

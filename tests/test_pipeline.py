@@ -17,7 +17,7 @@ def test_image_sets_are_deterministic_and_shared(tiny_run: Path, tmp_path: Path)
     from nbv.config import load_config
     from nbv.data.generate import load_image_set
     from nbv.run import open_run
-    from nbv.study import generate_dataset
+    from nbv.stages.images import generate_dataset
 
     cfg = load_config("tiny")
     objects = load_image_set(tiny_run, "objects", cfg)
@@ -579,7 +579,7 @@ def test_image_sets_in_the_hand_view(tmp_path: Path):
     full frame (the same poses)."""
     from nbv.data.generate import load_image_set
     from nbv.run import open_run
-    from nbv.study import generate_dataset
+    from nbv.stages.images import generate_dataset
 
     filled = {}
     for view in ("full", "hand"):

@@ -7,12 +7,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from conftest import policy_headline
 from nbv.classifier.metrics import confidence_difference, fuse_probabilities
 from nbv.config import load_config
 from nbv.env import NextBestViewEnv
 from nbv.evaluate.rollout import rollout
 from nbv.geometry import axis_angle_to_quat, quat_angle_deg
-from nbv.policies import BASELINES
+from nbv.policies import POLICIES
 from nbv.policies.baselines import turned
 from nbv.policies.tour import choose_tour
 
@@ -220,7 +221,7 @@ def test_fixed_tour_applies_its_turns_and_replaces_an_unreachable_one(fake_class
         z = np.array([0.0, 0.0, 1.0])
         library = [axis_angle_to_quat(z, np.radians(a)) for a in (90.0, 180.0, 270.0)]
         tour = {"library": library, "ranking": [[2, 0, 1], [2, 1, 0], [0, 1, 2]]}
-        policy = BASELINES["fixed_tour"](env, tour=tour, steps=3)
+        policy = POLICIES["fixed_tour"](env, tour=tour, steps=3)
         starts = {"object": np.array([0]), "pose": start[None]}
         rows = rollout(policy, env, starts, 3, "fixed_tour")
         angles = [
@@ -247,7 +248,7 @@ def test_fixed_tour_applies_its_turns_and_replaces_an_unreachable_one(fake_class
             ok.append(env.check_reachable(env.box.from_pose(turned(start, q))))
         bad, good = ok.index(False), ok.index(True)
         tour = {"library": turns, "ranking": [[bad, good]]}
-        policy = BASELINES["fixed_tour"](env, tour=tour, steps=1)
+        policy = POLICIES["fixed_tour"](env, tour=tour, steps=1)
         policy.reset({"achieved_pose": start})
         action, _ = policy.predict(np.zeros(1))
         np.testing.assert_allclose(action, env.box.from_pose(turned(start, turns[good])))
@@ -259,7 +260,7 @@ def test_fixed_tour_applies_its_turns_and_replaces_an_unreachable_one(fake_class
 def test_evaluation_starts_are_disjoint_from_validation_and_training_starts(tmp_path):
     from nbv.agent.sac import validation_starts
     from nbv.env.factory import make_env_fn
-    from nbv.study import evaluation_starts_config
+    from nbv.stages.evaluation import evaluation_starts_config
 
     cfg = load_config("tiny", ["scene.mode=robot"])
     n = 3
@@ -291,16 +292,14 @@ def _summary(by_k: dict[str, list[tuple[float, float, float]]]) -> object:
     from nbv.results import EvalSummary
 
     def h(final: float, deployable: bool, curve: list[float]) -> dict:
-        return {
-            "deployable": deployable,
-            "accuracy_fused": final,
-            "accuracy_fused_vs_actions": curve,
-            "accuracy_fused_ci95": [final - 0.1, final + 0.1],
-            "accuracy_most_confident": final,
-            "new_views_per_episode": 3.0,
-            "refused_actions": 0.0,
-            "ik_checks_per_episode": 4.0,
-        }
+        return policy_headline(
+            deployable=deployable,
+            accuracy_fused=final,
+            accuracy_fused_vs_actions=curve,
+            accuracy_fused_ci95=[final - 0.1, final + 0.1],
+            new_views_per_episode=3.0,
+            ik_checks_per_episode=4.0,
+        )
 
     return EvalSummary(
         agent="agent5-deployable",
@@ -384,7 +383,8 @@ def test_an_evaluation_of_the_blind_protocol_is_read_with_the_blind_names(tmp_pa
         files.metrics(policy).write_text(
             json.dumps({"accuracy_vs_actions": {"fused": [0.5, final]}, "deployable": True})
         )
-    h = {"deployable": True, "accuracy_most_confident": 0.5, "new_views_per_episode": 2.0}
+    # as written then: without the IK checks, the no-candidate share and the curve
+    h = policy_headline(accuracy_most_confident=0.5, new_views_per_episode=2.0)
     files.summary.write_text(
         json.dumps(
             {

@@ -384,7 +384,7 @@ def test_os_errors_and_damaged_files_are_one_line(tmp_path: Path, capsys):
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "Traceback" not in err and "cannot write" in err
     from nbv.run import open_run
-    from nbv.study import record_time
+    from nbv.stages import record_time
 
     run, _ = open_run(tmp_path / "r", "tiny")
     (run / "timings.json").write_text("{garbage")

@@ -106,7 +106,8 @@ def run_variant(
     from nbv.config import with_overrides
     from nbv.results import EvalSummary, TrainingSummary
     from nbv.run import RunLayout, open_run
-    from nbv.study import agent_config, evaluate_agent
+    from nbv.stages.agents import agent_config
+    from nbv.stages.evaluation import evaluate_agent
 
     sets = [
         *VARIANTS[name],
@@ -164,7 +165,7 @@ def run_baselines(
     """greedy and oracle (with random and the sweep, as a check that the starts are the same)
     in a run folder of their own, under AGENT's evaluation folder; nothing is trained."""
     from nbv.run import RunLayout, open_run
-    from nbv.study import evaluate_agent
+    from nbv.stages.evaluation import evaluate_agent
 
     sets = [
         PAPER_REWARD,  # what the first ones were made with; no baseline's choice depends on it

@@ -204,7 +204,7 @@ def run_cell(
     from nbv.classifier.metrics import accuracy, confusion_matrix, per_class_accuracy
     from nbv.data.generate import load_image_set
     from nbv.run import RunLayout, open_run
-    from nbv.study import MODEL_TRAIN_SET, train_model
+    from nbv.stages.classifiers import MODEL_TRAIN_SET, train_model
 
     overrides = [f"scene.camera.size_px={size}", f"classifier.width={width}", *recipe]
     key = cell_key(size, width, int(recipe_value(recipe, "classifier.epochs")))

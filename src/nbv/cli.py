@@ -175,7 +175,7 @@ def _run(args: argparse.Namespace, config: str | None = None):  # type: ignore[n
 
 def cmd_dataset_generate(args: argparse.Namespace) -> None:
     from nbv.run import RunLayout
-    from nbv.study import generate_dataset
+    from nbv.stages.images import generate_dataset
 
     run, cfg = _run(args)
     m = generate_dataset(cfg, run)
@@ -198,7 +198,7 @@ def cmd_dataset_export_png(args: argparse.Namespace) -> None:
 def cmd_classifier_train(args: argparse.Namespace) -> None:
     from nbv.paper import MODEL_LABELS
     from nbv.run import RunLayout
-    from nbv.study import train_model
+    from nbv.stages.classifiers import train_model
 
     run, cfg = _run(args)
     for model in args.model:
@@ -211,7 +211,7 @@ def cmd_classifier_train(args: argparse.Namespace) -> None:
 
 def cmd_classifier_evaluate(args: argparse.Namespace) -> None:
     from nbv.run import RunLayout
-    from nbv.study import evaluate_classifiers
+    from nbv.stages.classifiers import evaluate_classifiers
 
     run, cfg = _run(args)
     evaluate_classifiers(cfg, run)
@@ -222,7 +222,7 @@ def cmd_classifier_evaluate(args: argparse.Namespace) -> None:
 
 def cmd_agent_train(args: argparse.Namespace) -> None:
     from nbv.run import RunLayout
-    from nbv.study import train_agent
+    from nbv.stages.agents import train_agent
 
     run, cfg = _run(args)
     s = train_agent(cfg, run, args.agent, args.observation, args.n_envs)
@@ -236,7 +236,7 @@ def cmd_agent_train(args: argparse.Namespace) -> None:
 
 def cmd_evaluate(args: argparse.Namespace) -> None:
     from nbv.run import RunLayout
-    from nbv.study import evaluate_agent
+    from nbv.stages.evaluation import evaluate_agent
 
     run, cfg = _run(args)
     s = evaluate_agent(cfg, run, args.agent)
@@ -246,10 +246,10 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
     )
     for p, h in s.policies.items():
         print(
-            f"{p:<12} {'yes' if h['deployable'] else 'no':>10} {h['new_views_per_episode']:>9.1f} "
-            f"{h['cdiff']['best']:>+11.3f} {100 * h['accuracy_start_view']:>8.1f}% "
-            f"{100 * h['accuracy_fused']:>8.1f}% {100 * h['accuracy_most_confident']:>8.1f}% "
-            f"{100 * h['accuracy_best_pose_oracle']:>15.1f}%"
+            f"{p:<12} {'yes' if h.deployable else 'no':>10} {h.new_views_per_episode:>9.1f} "
+            f"{h.cdiff['best']:>+11.3f} {100 * h.accuracy_start_view:>8.1f}% "
+            f"{100 * h.accuracy_fused:>8.1f}% {100 * h.accuracy_most_confident:>8.1f}% "
+            f"{100 * h.accuracy_best_pose_oracle:>15.1f}%"
         )
     best = s.strongest_baseline
     if best and best in s.agent_minus_policy_fused:
@@ -260,6 +260,21 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
             f"{100 * d['ci95'][1]:+.1f}] (paired)"
         )
     print(f"per-step tables, metrics and figures in {RunLayout(run).evaluation(s.agent).dir}")
+
+
+def cmd_config_policies(args: argparse.Namespace) -> None:
+    from nbv.policies import POLICIES, policy_names
+
+    policy_names()  # the built-in baselines registered
+    print("| policy | what it knows | renders / action | IK checks / action | what it does |")
+    print("|---|---|---|---|---|")
+    for name, cls in POLICIES.items():
+        k = cls.knowledge(args.observation)
+        used = [f for f, v in k._asdict().items() if v]
+        knows = "deployable" if k.deployable else "uses " + ", ".join(used)
+        print(
+            f"| {name} | {knows} | {cls.cost.renders} | {cls.cost.ik_checks} | {cls.description} |"
+        )
 
 
 def cmd_report(args: argparse.Namespace) -> None:
@@ -358,6 +373,18 @@ def build_parser() -> argparse.ArgumentParser:
     p = command(g, "show", cmd_config_show, "print the resolved config as YAML")
     _config_args(p)
     p = command(g, "keys", cmd_config_keys, "list every config key with its default and meaning")
+    p = command(
+        g,
+        "policies",
+        cmd_config_policies,
+        "the policies eval.policies allows: what each knows, costs and does (Markdown)",
+    )
+    p.add_argument(
+        "--observation",
+        choices=["paper", "paper_code", "deployable"],
+        default="deployable",
+        help="the agent's observation (what it knows depends on it)",
+    )
 
     g = group("objects", "the TEOS L1 object sets")
     p = command(g, "export", cmd_objects_export, "write one binary STL (metres) per class")

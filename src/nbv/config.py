@@ -23,6 +23,7 @@ import yaml
 
 from nbv import paper
 from nbv.errors import ConfigError
+from nbv.policies.registry import policy_names
 
 PRESET_DIR = Path(__file__).parent / "presets"
 
@@ -386,21 +387,6 @@ class AgentConfig:
     device: str = _f("auto", "auto | cpu | cuda")
 
 
-#: The agent and the baselines of nbv.policies (a test keeps the two lists equal).
-EVAL_POLICIES = (
-    "agent",
-    "start_only",
-    "random",
-    "sweep",
-    "fixed_tour",
-    "random_blind",
-    "sweep_blind",
-    "greedy",
-    "greedy_fused",
-    "oracle",
-)
-
-
 @dataclass(frozen=True)
 class EvalConfig:
     """Evaluation of policies and baselines on the same saved start poses."""
@@ -409,7 +395,9 @@ class EvalConfig:
         paper.EVAL_EPISODES_PER_OBJECT, "random start poses per object", lo=1, hi=100_000
     )
     steps: int = _f(10, "actions per episode", lo=1)
-    policies: tuple[str, ...] = _f(EVAL_POLICIES, "policies and baselines (nbv.policies)")
+    policies: tuple[str, ...] = _f(
+        policy_names(), "policies and baselines (nbv.policies; `nbv policies` lists them)"
+    )
     greedy_candidates: int = _f(8, "greedy look-ahead / oracle: candidate poses per step (K)", lo=1)
     reach_tries: int = _f(
         20,
@@ -824,10 +812,11 @@ def validate(cfg: ExperimentConfig) -> None:
             f"classifier.device: invalid value {dev!r} (allowed: auto | cpu | cuda | cuda:N)"
         )
     _check_reproduce_agents(cfg.reproduce.agents, cfg.env.observation)
+    allowed = policy_names()  # the registry now (a user's policy registers on import)
     for name in cfg.eval.policies:
-        if name not in EVAL_POLICIES:
+        if name not in allowed:
             raise ConfigError(
-                f"eval.policies: invalid value {name!r} (allowed: {', '.join(EVAL_POLICIES)})"
+                f"eval.policies: invalid value {name!r} (allowed: {', '.join(allowed)})"
             )
     for key in ("new_view_min_rotation_deg", "new_view_min_position_m"):
         value = getattr(cfg.env, key)

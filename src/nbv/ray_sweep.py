@@ -29,7 +29,8 @@ from typing import Any
 from nbv.config import ExperimentConfig
 from nbv.errors import ConfigError, DataError, NbvError, first_line
 from nbv.run import RunLayout, RunLock, open_run
-from nbv.study import Task, log, ready_tasks, run_task, seed_run, study_tasks
+from nbv.stages import log
+from nbv.study import Task, ready_tasks, run_task, seed_run, study_tasks
 
 #: how often Ray runs a task again after its worker process died or its node was lost
 RETRIES = 3

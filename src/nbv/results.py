@@ -8,9 +8,10 @@ one that files written by earlier versions do not have.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 from nbv.config import view_words
 from nbv.errors import DataError
@@ -172,6 +173,86 @@ class TrainingSummary(JsonRecord):
     validation_sha256: str | None = None  # validation.csv's at the end (checked by the report)
 
 
+def _fits(cls: type, data: Any) -> bool:
+    """Whether ``data`` is a dict with every field of dataclass ``cls`` that has no default and
+    no other key."""
+    fields = dataclasses.fields(cls)
+    needed = {
+        f.name
+        for f in fields
+        if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+    }
+    return isinstance(data, dict) and needed <= set(data) <= {f.name for f in fields}
+
+
+@dataclass(frozen=True, kw_only=True)
+class PolicyHeadline:
+    """One policy's headline numbers in an evaluation (``summary.json``'s ``policies``): what
+    it is and knows, what it cost per episode, and its decisions' accuracy (%) after all
+    actions; the full tables are its ``metrics.json``."""
+
+    description: str
+    knows: dict[str, bool]  # nbv.policies.Knowledge's fields
+    deployable: bool
+    new_views_per_episode: float
+    refused_actions: float  # % of actions
+    out_of_view_actions: float  # % of reached actions
+    renders_per_episode: float
+    classifier_calls_per_episode: float
+    # absent in summaries before issue 28's protocol:
+    ik_checks_per_episode: float = 0.0
+    no_candidate_actions: float = 0.0
+    accuracy_start_view: float
+    accuracy_best_pose_oracle: float
+    cdiff: dict[str, float]  # mean over objects: start, first, best, changes, steps to best
+    conf_true: dict[str, float]  # the same for the true class's confidence
+    accuracy_most_confident: float
+    accuracy_fused: float
+    accuracy_fused_ci95: list[float | None]  # None: no interval (one episode)
+    #: after k = 0..T actions (absent before the curve was stored: the level after T only)
+    accuracy_fused_vs_actions: list[float] | None = None
+
+    #: the fields that are a policy's metrics.json values as they are
+    FROM_METRICS: ClassVar[tuple[str, ...]] = (
+        "description",
+        "knows",
+        "deployable",
+        "new_views_per_episode",
+        "refused_actions",
+        "out_of_view_actions",
+        "renders_per_episode",
+        "classifier_calls_per_episode",
+        "ik_checks_per_episode",
+        "no_candidate_actions",
+        "accuracy_start_view",
+        "accuracy_best_pose_oracle",
+    )
+
+    @classmethod
+    def from_metrics(cls, m: dict[str, Any]) -> PolicyHeadline:
+        """The headline of a policy's ``metrics.json`` content."""
+        av = m["accuracy_vs_actions"]
+        return cls(
+            **{
+                **{k: m[k] for k in cls.FROM_METRICS},
+                "cdiff": m["cdiff"]["mean"],
+                "conf_true": m["conf_true"]["mean"],
+                "accuracy_most_confident": av["most_confident"][-1],
+                "accuracy_fused": av["fused"][-1],
+                "accuracy_fused_ci95": m["accuracy_vs_actions_ci95"]["fused"][-1],
+                "accuracy_fused_vs_actions": av["fused"],
+            }
+        )
+
+    def fused_after(self, k: int, steps: int) -> float | None:
+        """The fused accuracy after k actions (summaries before the curve: after all
+        ``steps`` only)."""
+        curve = self.accuracy_fused_vs_actions
+        if curve is None:
+            return self.accuracy_fused if k == steps else None
+        return curve[k] if k < len(curve) else None
+
+
 @dataclass(frozen=True)
 class EvalSummary(JsonRecord):
     """What ``evaluate_agent`` returns and writes to ``eval/<agent>/summary.json``: the setting,
@@ -199,7 +280,7 @@ class EvalSummary(JsonRecord):
     episodes_per_object: int
     steps: int
     greedy_candidates: int
-    policies: dict[str, dict[str, Any]]
+    policies: dict[str, PolicyHeadline]
     agent_minus_policy_fused: dict[str, dict[str, Any]]
     #: baseline -> after k = 0..T actions, the agent's fused accuracy minus the baseline's,
     #: paired on the start poses ({"difference", "ci95"}); summaries before it have none
@@ -211,3 +292,20 @@ class EvalSummary(JsonRecord):
     #: env.new_view_min_*; 1, summaries without the key: blind random and sweep, renamed to
     #: random_blind and sweep_blind when read)
     protocol: int = 1
+
+    def __post_init__(self) -> None:  # as read from JSON: each policy's headline typed
+        object.__setattr__(
+            self,
+            "policies",
+            {
+                p: h if isinstance(h, PolicyHeadline) else PolicyHeadline(**h)
+                for p, h in self.policies.items()
+            },
+        )
+
+    @classmethod
+    def check(cls, data: dict[str, Any]) -> bool:
+        policies = data.get("policies")
+        return isinstance(policies, dict) and all(
+            _fits(PolicyHeadline, h) for h in policies.values()
+        )

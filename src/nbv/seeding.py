@@ -25,3 +25,24 @@ def _word(s: int | str) -> int:
 
         data = hashlib.sha256(data).digest()[:16]
     return int.from_bytes(data.ljust(16, b"\0"), "little") % 2**63
+
+
+#: Seeds derived from the run's seed by a fixed offset, by name (kept as they were first drawn,
+#: so that every stored result stays the same): ``derived_seed(seed, name, i)`` is
+#: ``seed + i * OFFSETS[name]``.
+OFFSETS = {
+    # the classifiers' training: M(S_objects) 0, M(S_robot) 1, M_pre(S_robot) 2
+    "classifier": 1,
+    # env i of a vector env (agent.n_envs)
+    "vec_env": 1000,
+    # the evaluation's start poses: the validation starts' draw from another seed, so the two
+    # lists are disjoint (tests/test_protocol.py)
+    "evaluation_starts": 7919,
+    # the blind random views on the validation starts (the validation curve's reference line)
+    "validation_random": 104729,
+}
+
+
+def derived_seed(seed: int, name: str, index: int = 1) -> int:
+    """The seed of stream ``name`` (:data:`OFFSETS`), ``index`` (the model, the env) of it."""
+    return seed + index * OFFSETS[name]

@@ -35,7 +35,7 @@ from nbv.io import (
 )
 from nbv.results import SELECTION_COLUMN, TrainingSummary
 from nbv.run import AgentFiles, RunLayout
-from nbv.seeding import make_rng
+from nbv.seeding import derived_seed, make_rng
 
 
 def learning_starts(cfg: ExperimentConfig, n_classes: int) -> int:
@@ -159,11 +159,11 @@ def _validate_random_views(
     validation starts, in an env of its own so the agent's validation is untouched: the level a
     learned policy has to rise above, drawn on the validation curves."""
     from nbv.env import NextBestViewEnv
-    from nbv.policies import BASELINES
+    from nbv.policies.baselines import RandomBlind
 
     env = NextBestViewEnv(cfg, run=run, threads=1)
     try:
-        policy = BASELINES["random_blind"](env, seed=cfg.seed + 104729)
+        policy = RandomBlind(env, seed=derived_seed(cfg.seed, "validation_random"))
         row = run_validation(policy, env, starts, cfg.agent.val_steps)
     finally:
         env.close()

@@ -9,6 +9,7 @@ from typing import Any
 
 from nbv.config import ExperimentConfig
 from nbv.errors import ConfigError, DataError
+from nbv.seeding import derived_seed
 
 
 def make_env(run: str | Path, agent: str | None = None, **kwargs: Any) -> Any:
@@ -206,7 +207,7 @@ def make_vec_env(
     kind = kind or vec_env_kind(cfg)
     # agent.overlap: the env steps in a worker while this process updates, even with one env
     subprocess = n > 1 or cfg.agent.overlap
-    seeds = [seed + 1000 * i for i in range(n)]
+    seeds = [derived_seed(seed, "vec_env", i) for i in range(n)]
     # one torch thread everywhere: with 2, OpenMP threads wait on each other whenever the other
     # core is busy (a SAC step became >6x slower), and the [64, 64] MLP and a batch-1 CNN forward
     # gain little from a second thread anyway (docs/PERFORMANCE.md)

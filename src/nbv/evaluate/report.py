@@ -17,9 +17,11 @@ from nbv.errors import ConfigError, DataError
 from nbv.io import atomic_write_text
 from nbv.machine import machine_info
 from nbv.paper import MODEL_LABELS
+from nbv.policies.registry import find
 from nbv.results import (
     EvalSummary,
     ImageSetManifest,
+    PolicyHeadline,
     TrainingSummary,
     load_policy_metrics,
     policy_folder,
@@ -36,8 +38,8 @@ def _load(path: Path) -> Any:
     return read_json(path, "run file") if path.exists() else None
 
 
-def _ci(h: dict[str, Any]) -> str:
-    ci = h.get("accuracy_fused_ci95") or [None, None]
+def _ci(h: PolicyHeadline) -> str:
+    ci = h.accuracy_fused_ci95 or [None, None]
     if ci[0] is None or ci[1] is None:
         return ""
     return f" [{100 * ci[0]:.0f}, {100 * ci[1]:.0f}]"
@@ -450,8 +452,8 @@ def build_markdown(run: Path, seeds: list[Path] | None = None) -> str:
     return "\n".join(out) + "\n"
 
 
-def _knows(h: dict[str, Any]) -> str:
-    k = h["knows"]
+def _knows(h: PolicyHeadline) -> str:
+    k = h.knows
     used = [
         label
         for key, label in (
@@ -473,8 +475,8 @@ def strongest_baseline(s: EvalSummary) -> str:
     fused accuracy after all actions ('' if none)."""
     if s.strongest_baseline:
         return s.strongest_baseline
-    label_free = {p: h for p, h in s.policies.items() if p != "agent" and h.get("deployable")}
-    return max(label_free, key=lambda p: label_free[p]["accuracy_fused"]) if label_free else ""
+    label_free = {p: h for p, h in s.policies.items() if p != "agent" and h.deployable}
+    return max(label_free, key=lambda p: label_free[p].accuracy_fused) if label_free else ""
 
 
 def _diff_cell(d: dict[str, Any] | None) -> str:
@@ -528,7 +530,7 @@ def headline(summaries: list[EvalSummary]) -> list[str]:
         for k in ks:
             rows.append(
                 f"| {s.mode} | {s.agent} | {best} | {k} | "
-                f"{_pct(_at(a, k, s.steps))} | {_pct(_at(b, k, s.steps))} | "
+                f"{_pct(a.fused_after(k, s.steps))} | {_pct(b.fused_after(k, s.steps))} | "
                 f"{_diff_cell(by_k[k] if k < len(by_k) else None)} |"
             )
     if not rows:
@@ -559,15 +561,6 @@ def headline(summaries: list[EvalSummary]) -> list[str]:
     return lines + _all_policies(summaries)
 
 
-def _at(h: dict[str, Any], k: int, steps: int) -> float | None:
-    """A policy's fused accuracy after k actions (summaries before the curve have the level
-    after all ``steps`` only)."""
-    curve = h.get("accuracy_fused_vs_actions")
-    if curve is None:
-        return h["accuracy_fused"] if k == steps else None
-    return curve[k] if k < len(curve) else None
-
-
 def _all_policies(summaries: list[EvalSummary]) -> list[str]:
     rows = []
     for s in summaries:
@@ -575,16 +568,17 @@ def _all_policies(summaries: list[EvalSummary]) -> list[str]:
             continue
         paired = s.agent_minus_policy_fused
         for p, h in s.policies.items():
-            if not (h.get("deployable") or p == "greedy_fused"):
+            registered = find(p)
+            if not (h.deployable or (registered is not None and registered.reference)):
                 continue
             label = f"{s.agent} (learned)" if p == "agent" else p
-            if not h.get("deployable"):
+            if not h.deployable:
                 label += " (uses the simulator)"
             rows.append(
-                f"| {s.mode} | {label} | {_pct(h['accuracy_fused'])}{_ci(h)} | "
-                f"{_diff_cell(paired.get(p))} | {_pct(h['accuracy_most_confident'])} | "
-                f"{h['new_views_per_episode']:.1f} | {_pct(h['refused_actions'])} | "
-                f"{h.get('ik_checks_per_episode', 0.0):.1f} |"
+                f"| {s.mode} | {label} | {_pct(h.accuracy_fused)}{_ci(h)} | "
+                f"{_diff_cell(paired.get(p))} | {_pct(h.accuracy_most_confident)} | "
+                f"{h.new_views_per_episode:.1f} | {_pct(h.refused_actions)} | "
+                f"{h.ik_checks_per_episode:.1f} |"
             )
     return [
         "Every label-free policy after all actions (and the fused greedy look-ahead, which "
@@ -691,12 +685,12 @@ def agent_section(run: Path, s: EvalSummary) -> list[str]:
     ]
     for p, h in s.policies.items():
         out.append(
-            f"| {p} | {h['description']} | {_knows(h)} | {h['new_views_per_episode']:.1f} | "
-            f"{_pct(h['refused_actions'])} | {h.get('ik_checks_per_episode', 0.0):.1f} | "
-            f"{h['renders_per_episode']:.1f} | "
-            f"{h['classifier_calls_per_episode']:.1f} | {_pct(h['accuracy_fused'])}{_ci(h)} | "
-            f"{_pct(h['accuracy_most_confident'])} | {_pct(h['accuracy_start_view'])} | "
-            f"{_pct(h['accuracy_best_pose_oracle'])} | {h['cdiff']['best']:+.3f} |"
+            f"| {p} | {h.description} | {_knows(h)} | {h.new_views_per_episode:.1f} | "
+            f"{_pct(h.refused_actions)} | {h.ik_checks_per_episode:.1f} | "
+            f"{h.renders_per_episode:.1f} | "
+            f"{h.classifier_calls_per_episode:.1f} | {_pct(h.accuracy_fused)}{_ci(h)} | "
+            f"{_pct(h.accuracy_most_confident)} | {_pct(h.accuracy_start_view)} | "
+            f"{_pct(h.accuracy_best_pose_oracle)} | {h.cdiff['best']:+.3f} |"
         )
     out.append("")
     if files.figure("accuracy_vs_actions.png").exists():

@@ -10,71 +10,20 @@ from __future__ import annotations
 
 import itertools
 from collections.abc import Iterable
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 
 from nbv.classifier.metrics import confidence_difference, fuse_probabilities
 from nbv.geometry import axis_angle_to_quat, quat_multiply
+from nbv.policies.registry import Cost, EvalContext, Knowledge, Policy
 
 
-class Knowledge(NamedTuple):
-    """What a policy uses to act, beyond its own observations of the views it was shown."""
-
-    label_in_observation: bool  # its observation needs the true class (C_diff, one-hot)
-    label_in_choice: bool  # it picks its actions with the true class
-    simulator_look_ahead: bool  # it renders poses it does not take
-
-    @property
-    def deployable(self) -> bool:
-        """Could run on a real arm with an unknown object."""
-        return not (self.label_in_observation or self.label_in_choice or self.simulator_look_ahead)
-
-
-#: What each policy knows (shown in the report next to its numbers); the agent's depends on its
-#: observation (:func:`knowledge`). The arm's own IK check (``random``, ``sweep``, ``fixed_tour``)
-#: is no knowledge a deployed arm lacks: its controller checks a pose before it moves.
-KNOWLEDGE = {
-    "start_only": Knowledge(False, False, False),
-    "random": Knowledge(False, False, False),
-    "sweep": Knowledge(False, False, False),
-    "fixed_tour": Knowledge(False, False, False),
-    "random_blind": Knowledge(False, False, False),
-    "sweep_blind": Knowledge(False, False, False),
-    "greedy": Knowledge(False, False, True),
-    "greedy_fused": Knowledge(False, False, True),
-    "oracle": Knowledge(False, True, True),
-}
-
-#: What each policy does (shown in the report next to its numbers).
-DESCRIPTIONS = {
-    "agent": "the learned SAC policy",
-    "start_only": "stays at the start pose (one view, repeated)",
-    "random": "random poses (scene.rotation_sampler, uniform positions in the action box), each checked with the arm's IK first; the first reachable one is commanded (eval.reach_tries)",
-    "sweep": "the start pose turned about the vertical axis in equal steps, each turn checked with the arm's IK; an unreachable turn is replaced by the nearest reachable one",
-    "fixed_tour": "a fixed sequence of turns of the start pose, chosen by the run's classifier on the validation starts, applied unchanged at test (IK-checked, the next-ranked turn when one is unreachable)",
-    "random_blind": "random poses commanded without checking reachability (the paper's random baseline; refused poses waste the action)",
-    "sweep_blind": "the fixed sweep commanded without checking reachability",
-    "greedy": "greedy one-step look-ahead over K rendered candidates, most confident single view (uses the simulator)",
-    "greedy_fused": "greedy one-step look-ahead over K rendered candidates, the one whose view makes the fused belief most confident (uses the simulator)",
-    "oracle": "best of K rendered candidates by the true-class confidence difference (uses the simulator and the label)",
-}
-
-
-def knowledge(policy: str, observation: str = "deployable") -> Knowledge:
-    """What ``policy`` knows; for ``agent``, what its ``env.observation`` contains."""
-    if policy == "agent":
-        return Knowledge(observation != "deployable", False, False)
-    return KNOWLEDGE[policy]
-
-
-class Baseline:
+class Baseline(Policy):
     """Base class: ``reset(info)`` at the start of each episode, then ``predict`` per step.
 
     ``no_candidate`` is True after a step where the policy found no acceptable pose (every pose
     it tried was refused by the IK check) and stayed where it was; the rollout records it."""
-
-    name = "baseline"
 
     def __init__(
         self,
@@ -95,6 +44,18 @@ class Baseline:
         self.pose = np.zeros(7)  # the achieved pose now
         self.t = 0
         self.no_candidate = False
+
+    @classmethod
+    def build(cls, ctx: EvalContext, **kwargs: Any) -> Baseline:
+        e = ctx.cfg.eval
+        return cls(
+            ctx.env,
+            seed=ctx.cfg.seed,
+            candidates=e.greedy_candidates,
+            steps=e.steps,
+            reach_tries=e.reach_tries,
+            **kwargs,
+        )
 
     def reset(self, info: dict[str, Any]) -> None:
         self.start_pose = np.asarray(info["achieved_pose"], dtype=np.float64)
@@ -127,20 +88,17 @@ class Baseline:
 
 class StartOnly(Baseline):
     name = "start_only"
+    description = "stays at the start pose (one view, repeated)"
+    cost = Cost(renders="1", ik_checks="0")
 
     def next_action(self) -> np.ndarray:
         return self.env.box.from_pose(self.start_pose)
 
 
-class RandomBlind(Baseline):
-    name = "random_blind"
-
-    def next_action(self) -> np.ndarray:
-        return self.env.box.from_pose(self.env.scene.sample_poses(self.rng, 1)[0])
-
-
 class RandomViews(Baseline):
     name = "random"
+    description = "random poses (scene.rotation_sampler, uniform positions in the action box), each checked with the arm's IK first; the first reachable one is commanded (eval.reach_tries)"
+    cost = Cost(renders="1", ik_checks="1 .. reach_tries")
 
     def next_action(self) -> np.ndarray:
         draws = (self.env.scene.sample_poses(self.rng, 1)[0] for _ in itertools.count())
@@ -153,22 +111,21 @@ def turned(pose: np.ndarray, rotation: np.ndarray) -> np.ndarray:
     return np.concatenate([pose[:3], quat_multiply(rotation, pose[3:7])])
 
 
-class SweepBlind(Baseline):
-    name = "sweep_blind"
+class _SweepTurns(Baseline):
+    """The sweep's turns: at action t, the start pose turned about the vertical axis by
+    t / (steps + 1) of a full turn."""
 
     def angle(self) -> float:
         return 2.0 * np.pi * self.t / (self.steps + 1)
 
-    def next_action(self) -> np.ndarray:
-        turn = axis_angle_to_quat(np.array([0.0, 0.0, 1.0]), self.angle())
-        return self.env.box.from_pose(turned(self.start_pose, turn))
 
-
-class Sweep(SweepBlind):
+class Sweep(_SweepTurns):
     """The sweep's turn of this step; when the arm cannot reach it, the nearest turn (about the
     same axis, 5 degrees further each try, alternating sides) it can."""
 
     name = "sweep"
+    description = "the start pose turned about the vertical axis in equal steps, each turn checked with the arm's IK; an unreachable turn is replaced by the nearest reachable one"
+    cost = Cost(renders="1", ik_checks="1 .. reach_tries")
 
     def next_action(self) -> np.ndarray:
         z = np.array([0.0, 0.0, 1.0])
@@ -179,6 +136,75 @@ class Sweep(SweepBlind):
         return self.first_reachable(
             turned(self.start_pose, axis_angle_to_quat(z, self.angle() + d)) for d in turns
         )
+
+
+class FixedTour(Baseline):
+    """A fixed sequence of view changes relative to the start pose (as MVSelect chooses a second
+    view), chosen on the validation starts and then applied unchanged, label-free.
+
+    ``tour`` holds, for each action t, the library's turns in the order of preference the
+    selection gave (:func:`nbv.policies.tour.choose_tour`); at test the first the arm reaches
+    (IK check, at most ``reach_tries``) that is not within ``env.new_view_min_rotation_deg`` of
+    a turn this episode took (itself included) is commanded."""
+
+    name = "fixed_tour"
+    description = "a fixed sequence of turns of the start pose, chosen by the run's classifier on the validation starts, applied unchanged at test (IK-checked, the next-ranked turn when one is unreachable)"
+    cost = Cost(renders="1", ik_checks="1 .. reach_tries")
+
+    @classmethod
+    def inputs(cls, ctx: EvalContext) -> dict[str, Any]:
+        from nbv.policies.tour import tour_inputs
+
+        return {"tour": tour_inputs(ctx)}
+
+    @classmethod
+    def build(cls, ctx: EvalContext, **kwargs: Any) -> Baseline:
+        from nbv.policies.tour import evaluation_tour
+
+        return super().build(ctx, tour=evaluation_tour(ctx), **kwargs)
+
+    def __init__(self, env: Any, tour: dict[str, Any], **kwargs: Any) -> None:
+        from nbv.policies.tour import too_close
+
+        super().__init__(env, **kwargs)
+        self.library = np.asarray(tour["library"], dtype=np.float64)
+        self.ranking = [list(map(int, r)) for r in tour["ranking"]]
+        # a turn too close to one taken brings no new view: it is passed over like a taken one
+        self.close = too_close(self.library, env.new_view_thresholds()[0])
+        self.taken: set[int] = set()
+
+    def reset(self, info: dict[str, Any]) -> None:
+        super().reset(info)
+        self.taken = set()
+
+    def next_action(self) -> np.ndarray:
+        ranking = self.ranking[min(self.t, len(self.ranking)) - 1]
+        fresh = [r for r in ranking if not any(self.close[r, t] for t in self.taken)]
+        for r in fresh[: self.reach_tries]:
+            action = self.env.box.from_pose(turned(self.start_pose, self.library[r]))
+            if self.env.check_reachable(action):
+                self.taken.add(r)
+                return action
+        return self.stay()
+
+
+class RandomBlind(Baseline):
+    name = "random_blind"
+    description = "random poses commanded without checking reachability (the paper's random baseline; refused poses waste the action)"
+    cost = Cost(renders="1", ik_checks="0")
+
+    def next_action(self) -> np.ndarray:
+        return self.env.box.from_pose(self.env.scene.sample_poses(self.rng, 1)[0])
+
+
+class SweepBlind(_SweepTurns):
+    name = "sweep_blind"
+    description = "the fixed sweep commanded without checking reachability"
+    cost = Cost(renders="1", ik_checks="0")
+
+    def next_action(self) -> np.ndarray:
+        turn = axis_angle_to_quat(np.array([0.0, 0.0, 1.0]), self.angle())
+        return self.env.box.from_pose(turned(self.start_pose, turn))
 
 
 class _LookAhead(Baseline):
@@ -213,6 +239,9 @@ class _LookAhead(Baseline):
 
 class Greedy(_LookAhead):
     name = "greedy"
+    description = "greedy one-step look-ahead over K rendered candidates, most confident single view (uses the simulator)"
+    knows = Knowledge(False, False, True)
+    cost = Cost(renders="1 + K", ik_checks="K (the look-ahead's IK solves)")
 
     def score(self, probs: np.ndarray) -> float:
         return float(np.max(probs))
@@ -223,6 +252,10 @@ class GreedyFused(_LookAhead):
     the product of the episode's fused probabilities and the candidate view's (label-free)."""
 
     name = "greedy_fused"
+    description = "greedy one-step look-ahead over K rendered candidates, the one whose view makes the fused belief most confident (uses the simulator)"
+    knows = Knowledge(False, False, True)
+    cost = Cost(renders="1 + K", ik_checks="K (the look-ahead's IK solves)")
+    reference = True  # shown beside the label-free policies
 
     def score(self, probs: np.ndarray) -> float:
         fused = self.env.fused_probabilities
@@ -231,59 +264,9 @@ class GreedyFused(_LookAhead):
 
 class Oracle(_LookAhead):
     name = "oracle"
+    description = "best of K rendered candidates by the true-class confidence difference (uses the simulator and the label)"
+    knows = Knowledge(False, True, True)
+    cost = Cost(renders="1 + K", ik_checks="K (the look-ahead's IK solves)")
 
     def score(self, probs: np.ndarray) -> float:
         return float(confidence_difference(probs, self.env.true_class))
-
-
-class FixedTour(Baseline):
-    """A fixed sequence of view changes relative to the start pose (as MVSelect chooses a second
-    view), chosen on the validation starts and then applied unchanged, label-free.
-
-    ``tour`` holds, for each action t, the library's turns in the order of preference the
-    selection gave (:func:`nbv.policies.tour.choose_tour`); at test the first the arm reaches
-    (IK check, at most ``reach_tries``) that is not within ``env.new_view_min_rotation_deg`` of
-    a turn this episode took (itself included) is commanded."""
-
-    name = "fixed_tour"
-
-    def __init__(self, env: Any, tour: dict[str, Any], **kwargs: Any) -> None:
-        from nbv.policies.tour import too_close
-
-        super().__init__(env, **kwargs)
-        self.library = np.asarray(tour["library"], dtype=np.float64)
-        self.ranking = [list(map(int, r)) for r in tour["ranking"]]
-        # a turn too close to one taken brings no new view: it is passed over like a taken one
-        self.close = too_close(self.library, env.new_view_thresholds()[0])
-        self.taken: set[int] = set()
-
-    def reset(self, info: dict[str, Any]) -> None:
-        super().reset(info)
-        self.taken = set()
-
-    def next_action(self) -> np.ndarray:
-        ranking = self.ranking[min(self.t, len(self.ranking)) - 1]
-        fresh = [r for r in ranking if not any(self.close[r, t] for t in self.taken)]
-        for r in fresh[: self.reach_tries]:
-            action = self.env.box.from_pose(turned(self.start_pose, self.library[r]))
-            if self.env.check_reachable(action):
-                self.taken.add(r)
-                return action
-        return self.stay()
-
-
-#: Every baseline by name; ``fixed_tour`` needs its tour (made in the evaluation stage).
-BASELINES: dict[str, type[Baseline]] = {
-    cls.name: cls
-    for cls in (
-        StartOnly,
-        RandomViews,
-        Sweep,
-        FixedTour,
-        RandomBlind,
-        SweepBlind,
-        Greedy,
-        GreedyFused,
-        Oracle,
-    )
-}

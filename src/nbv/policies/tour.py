@@ -22,7 +22,9 @@ import numpy as np
 
 from nbv.classifier.metrics import confidence_difference, fuse_probabilities
 from nbv.geometry import quat_angle_deg, random_quat_uniform
+from nbv.io import atomic_write_json, read_json
 from nbv.policies.baselines import turned
+from nbv.policies.registry import EvalContext
 from nbv.seeding import make_rng
 
 
@@ -125,3 +127,46 @@ def make_tour(
         "validation_start_fused_cdiff": _fused_cdiff(views[:, 0], true),
         "validation_starts": int(len(true)),
     }
+
+
+#: the selection rule: 2 = a turn within the new-view angle of one chosen before adds nothing
+#: (tours of 1 were chosen without that)
+TOUR_RULE = 2
+
+
+def tour_inputs(ctx: EvalContext) -> dict[str, Any]:
+    """What an evaluation's tour is chosen from: it is chosen again (and evaluated again) when
+    any changes."""
+    e = ctx.cfg.eval
+    return {
+        "classifier_sha256": ctx.classifier_sha256,
+        "protocol": ctx.protocol,
+        "rule": TOUR_RULE,
+        "steps": e.steps,
+        "tour_candidates": e.tour_candidates,
+        "seed": ctx.cfg.seed,
+        "new_view_min_rotation_deg": ctx.env.new_view_thresholds()[0],
+    }
+
+
+def evaluation_tour(ctx: EvalContext) -> dict[str, Any]:
+    """The fixed tour of an evaluation (``eval/<agent>/fixed_tour/tour.json``): chosen on the
+    mode's validation starts (the agents' own, never the evaluation's) with the env's
+    classifier; remade when what it is chosen from changed (:func:`tour_inputs`)."""
+    path = ctx.folder / "fixed_tour" / "tour.json"
+    inputs = tour_inputs(ctx)
+    if path.exists():
+        stored = read_json(path, "fixed tour")
+        if isinstance(stored, dict) and stored.get("inputs") == inputs:
+            return stored
+    starts = ctx.validation_starts()
+    ctx.log(
+        f"[eval {ctx.agent}/fixed_tour] choosing the tour on {len(starts['object'])} "
+        "validation starts"
+    )
+    e = ctx.cfg.eval
+    tour = make_tour(ctx.env, starts, e.steps, e.tour_candidates, ctx.cfg.seed)
+    tour["inputs"] = inputs
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(path, tour)
+    return tour

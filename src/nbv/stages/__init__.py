@@ -1,0 +1,32 @@
+"""The study's stages, one module each, every one a function of (config, run folder) that
+resumes where it stopped: ``images`` (the image sets), ``classifiers`` (train and evaluate
+the three models), ``agents`` (an agent preset on the run, its training) and ``evaluation``
+(an agent and every registered baseline on the same start poses). :mod:`nbv.study` orders
+them; the CLI calls one per command. What every stage shares is here: its log line and its
+wall time.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from nbv.io import atomic_write_json
+from nbv.run import RunLayout
+
+
+def log(msg: str) -> None:
+    print(msg, flush=True)
+
+
+def record_time(run: Path, stage: str, seconds: float, path: Path | None = None) -> None:
+    """Add this call's wall time to ``timings.json`` (or ``path``), summed over resumed calls.
+    Stages that run at once (``nbv reproduce --jobs``) update it under a lock."""
+    from nbv.io import exclusive, read_json
+
+    layout = RunLayout(run)
+    path = path or layout.timings
+    with exclusive(layout.timings_lock):
+        data: dict[str, Any] = read_json(path, "stage timings") if path.exists() else {}
+        data[stage] = round(float(data.get(stage, 0.0)) + seconds, 2)
+        atomic_write_json(path, data)

@@ -1,0 +1,61 @@
+"""An agent of the study: an agent preset (agent1..agent5) on the run's config, and its
+training (``agents/<agent>/``)."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from nbv.config import OBSERVATIONS, ExperimentConfig, agent_folder_name, with_overrides
+from nbv.errors import ConfigError
+from nbv.results import (
+    TrainingSummary,
+)
+from nbv.stages import log, record_time
+
+
+def agent_config(
+    cfg: ExperimentConfig, agent: str, observation: str | None = None
+) -> tuple[str, ExperimentConfig]:
+    """The run's config with an agent preset (agent1..agent5) on top, optionally with another
+    observation; returns the agent's folder name (``agent4`` or ``agent4-deployable``)."""
+    from nbv.agent.sac import check_agent_name
+    from nbv.run import overlay
+
+    base, _, suffix = agent.partition("-")
+    check_agent_name(base)
+    if suffix and suffix not in OBSERVATIONS:
+        raise ConfigError(
+            f"--agent: invalid value {agent!r} (allowed: agent1..agent5, optionally with "
+            f"-{', -'.join(OBSERVATIONS)})"
+        )
+    observation = observation or suffix or None
+    acfg = overlay(cfg, base)
+    name = agent_folder_name(base, observation or "", acfg.env.observation)
+    if name != base:
+        changes = [f"env.observation={observation}"]
+        if acfg.agent.init_from:  # agent5 starts from agent4 with the same observation
+            init = agent_folder_name(acfg.agent.init_from, observation or "", acfg.env.observation)
+            changes.append(f"agent.init_from={init}")
+        acfg = with_overrides(acfg, *changes)
+    return name, acfg
+
+
+def train_agent(
+    cfg: ExperimentConfig,
+    run: Path,
+    agent: str,
+    observation: str | None = None,
+    n_envs: int | None = None,
+) -> TrainingSummary:
+    """Train one agent; ``n_envs`` (parallel environments) is an execution choice, not part of
+    the run's config."""
+    from nbv.agent.sac import train
+
+    name, acfg = agent_config(cfg, agent, observation)
+    if n_envs:
+        acfg = with_overrides(acfg, f"agent.n_envs={n_envs}")
+    t0 = time.perf_counter()
+    summary = train(acfg, run, name, log=log)
+    record_time(run, f"agent_{name}", time.perf_counter() - t0)
+    return summary
