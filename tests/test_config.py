@@ -427,7 +427,8 @@ def test_every_command_takes_the_same_config_flags():
             yield from leaves(sub, (*path, name))
 
     for name, p in leaves(build_parser()):
-        if name in ("config keys", "config policies"):  # the schema, the registry: no config
+        # the schema, the registry, documents of runs (each has its own config): no config
+        if name in ("config keys", "config policies", "results"):
             continue
         flags = {o: a.dest for a in p._actions for o in a.option_strings}
         assert flags.get("--config") == "config", name

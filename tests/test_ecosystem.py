@@ -139,7 +139,7 @@ def test_sb3_evaluation_on_replayed_starts_gives_one_score(fake_classifier, tmp_
     from stable_baselines3.common.evaluation import evaluate_policy
     from stable_baselines3.common.monitor import Monitor
 
-    from nbv.agent.sac import validation_starts
+    from nbv.agent.validation import validation_starts
     from nbv.env import ReplayStarts
 
     cfg = load_config("tiny", ["scene.mode=objects", "agent.val_episodes_per_object=2"])

@@ -11,7 +11,8 @@ import pytest
 from stable_baselines3 import SAC
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnvWrapper
 
-from nbv.agent.overlap import OverlappedSAC, OverlappedVecEnv, flush
+from nbv.agent.overlap import OverlappedSAC, flush
+from nbv.env.vec import OverlappedVecEnv
 
 
 class Recorder(VecEnvWrapper):

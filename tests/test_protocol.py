@@ -258,7 +258,7 @@ def test_fixed_tour_applies_its_turns_and_replaces_an_unreachable_one(fake_class
 
 
 def test_evaluation_starts_are_disjoint_from_validation_and_training_starts(tmp_path):
-    from nbv.agent.sac import validation_starts
+    from nbv.agent.validation import validation_starts
     from nbv.env.factory import make_env_fn
     from nbv.stages.evaluation import evaluation_starts_config
 

@@ -260,7 +260,7 @@ def test_replay_buffer_round_trip_and_shape_check(tmp_path: Path):
     from gymnasium import spaces
     from stable_baselines3.common.buffers import ReplayBuffer
 
-    from nbv.agent.sac import load_replay_buffer, save_replay_buffer
+    from nbv.agent.checkpoint import load_replay_buffer, save_replay_buffer
 
     obs, act = spaces.Box(-1, 1, (9,)), spaces.Box(-1, 1, (7,))
     a = ReplayBuffer(50, obs, act, device="cpu")
@@ -526,7 +526,7 @@ def test_the_same_step_is_committed_once(tmp_path: Path):
     second time only checkpoint.json changes, so a kill between files cannot break it."""
     from types import SimpleNamespace
 
-    from nbv.agent.sac import write_checkpoint
+    from nbv.agent.checkpoint import write_checkpoint
 
     buffer = SimpleNamespace(
         buffer_size=4,

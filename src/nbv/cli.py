@@ -14,7 +14,9 @@ import signal
 import sys
 import typing
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from nbv.errors import NbvError
 
@@ -27,23 +29,6 @@ class _Parser(argparse.ArgumentParser):
 
     def error(self, message: str) -> typing.NoReturn:
         self.exit(2, f"nbv: error: {message} (see: {self.prog} --help)\n")
-
-
-def _config_args(
-    p: argparse.ArgumentParser,
-    default: str | None = "quick",
-    config_help: str | None = None,
-    aliases: tuple[str, ...] = (),
-) -> None:
-    """``--config`` (preset or YAML; ``aliases`` are other names of the same flag) and ``--set``."""
-    p.add_argument(
-        "--config",
-        *aliases,
-        dest="config",
-        default=None,
-        help=config_help or f"preset name or YAML file (default: {default})",
-    )
-    add_set_argument(p)
 
 
 def add_set_argument(
@@ -92,15 +77,6 @@ def cmd_objects_export(args: argparse.Namespace) -> None:
 
 
 # ----------------------------------------------------------------------------- scene
-def _view_arg(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "--view",
-        choices=["full", "hand"],
-        default=None,
-        help="the camera's whole frame or the window around the hand (default: the config's)",
-    )
-
-
 def _scene_config(args: argparse.Namespace):  # type: ignore[no-untyped-def]
     from nbv.config import load_config
 
@@ -263,9 +239,8 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
 
 
 def cmd_config_policies(args: argparse.Namespace) -> None:
-    from nbv.policies import POLICIES, policy_names
+    from nbv.policies import POLICIES
 
-    policy_names()  # the built-in baselines registered
     print("| policy | what it knows | renders / action | IK checks / action | what it does |")
     print("|---|---|---|---|---|")
     for name, cls in POLICIES.items():
@@ -283,6 +258,15 @@ def cmd_report(args: argparse.Namespace) -> None:
     run, _ = _run(args)
     md, page = write_report(run, [Path(p) for p in args.seeds])
     print(f"wrote {md} and {page}")
+
+
+def cmd_results(args: argparse.Namespace) -> None:
+    from nbv.evaluate.results_doc import results_markdown
+    from nbv.io import atomic_write_text
+
+    command = "nbv results --runs " + " ".join(args.runs) + f" --out {args.out}"
+    atomic_write_text(args.out, results_markdown([Path(r) for r in args.runs], command))
+    print(f"wrote {args.out}")
 
 
 def cmd_reproduce(args: argparse.Namespace) -> None:
@@ -352,208 +336,6 @@ def cmd_bench(args: argparse.Namespace) -> None:
     print(json.dumps(result["targets"], indent=2))
 
 
-# ----------------------------------------------------------------------------- parser
-def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="nbv", description=__doc__.splitlines()[0] if __doc__ else None)
-    parser.add_argument("--version", action="store_true", help="print the version and exit")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-
-    def group(name: str, help: str) -> argparse._SubParsersAction:
-        g = sub.add_parser(name, help=help)
-        return g.add_subparsers(dest="subcommand", metavar="SUBCOMMAND", required=True)
-
-    def command(
-        parent: argparse._SubParsersAction, name: str, fn: Handler, help: str
-    ) -> argparse.ArgumentParser:
-        p = parent.add_parser(name, help=help, description=help)
-        p.set_defaults(handler=fn)
-        return p
-
-    g = group("config", "show configurations and their keys")
-    p = command(g, "show", cmd_config_show, "print the resolved config as YAML")
-    _config_args(p)
-    p = command(g, "keys", cmd_config_keys, "list every config key with its default and meaning")
-    p = command(
-        g,
-        "policies",
-        cmd_config_policies,
-        "the policies eval.policies allows: what each knows, costs and does (Markdown)",
-    )
-    p.add_argument(
-        "--observation",
-        choices=["paper", "paper_code", "deployable"],
-        default="deployable",
-        help="the agent's observation (what it knows depends on it)",
-    )
-
-    g = group("objects", "the TEOS L1 object sets")
-    p = command(g, "export", cmd_objects_export, "write one binary STL (metres) per class")
-    p.add_argument(
-        "--objects",
-        default="objects",
-        help="the object set: objects | distractors | complete | a mesh folder (default: objects)",
-    )
-    p.add_argument("--out", required=True, help="output folder")
-    _config_args(p)
-
-    g = group("scene", "render the scene")
-    p = command(
-        g,
-        "render",
-        cmd_scene_render,
-        "render the object (held by the arm or alone) at given or random poses",
-    )
-    p.add_argument("--mode", choices=["robot", "objects"], default=None)
-    p.add_argument("--object", default="0", help="class name (Object_03) or index")
-    p.add_argument("--pose", type=float, nargs=7, metavar=("X", "Y", "Z", "QX", "QY", "QZ", "QW"))
-    p.add_argument("--random", type=int, metavar="N", help="N random poses in the action box")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--size", type=int, default=None, help="image size in pixels")
-    _view_arg(p)
-    p.add_argument("--out", required=True, help="PNG file (numbered when --random N > 1)")
-    p.add_argument("--info", action="store_true", help="print one JSON line per image")
-    _config_args(p)
-    p = command(g, "grid", cmd_scene_grid, "contact sheet of every object, both modes, same poses")
-    p.add_argument("--out", required=True)
-    p.add_argument("--poses", type=int, default=4)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--size", type=int, default=96)
-    _view_arg(p)
-    _config_args(p)
-
-    def run_args(p: argparse.ArgumentParser) -> None:
-        p.add_argument(
-            "--run", required=True, help="run folder (created on first use; holds config.yaml)"
-        )
-        _config_args(p)
-
-    g = group("dataset", "the image sets S_objects and S_robot")
-    p = command(g, "generate", cmd_dataset_generate, "render the image sets (parallel, resumable)")
-    run_args(p)
-    p = command(
-        g,
-        "export-png",
-        cmd_dataset_export_png,
-        "write <set>/<split>/<class>/*.png (ImageFolder layout)",
-    )
-    run_args(p)
-    p.add_argument("--out", required=True)
-    p.add_argument("--sets", nargs="*", choices=["objects", "robot"])
-
-    g = group("classifier", "BasicNet classifiers M(S_objects), M(S_robot), M_pre(S_robot)")
-    p = command(g, "train", cmd_classifier_train, "train one or more models (resumable)")
-    p.add_argument("--model", nargs="+", choices=["objects", "robot", "robot_pre"], required=True)
-    run_args(p)
-    p = command(
-        g, "evaluate", cmd_classifier_evaluate, "accuracy table, confusion matrices, UMAP figures"
-    )
-    run_args(p)
-    g = group("agent", "SAC agents of the paper (agent1..agent5)")
-    p = command(g, "train", cmd_agent_train, "train (or resume) one agent")
-    p.add_argument("--agent", required=True, help="agent1 .. agent5 (the paper's table)")
-    p.add_argument(
-        "--n-envs",
-        type=int,
-        default=None,
-        help="parallel environments (subprocesses); default agent.n_envs",
-    )
-    p.add_argument(
-        "--observation",
-        choices=["paper", "paper_code", "deployable"],
-        default=None,
-        help="observation (default: the preset's, paper); others train under <agent>-<observation>",
-    )
-    run_args(p)
-
-    p = sub.add_parser(
-        "evaluate", help="evaluate an agent and the baselines on the same start poses"
-    )
-    p.set_defaults(handler=cmd_evaluate)
-    p.add_argument("--agent", required=True, help="agent1 .. agent5, or e.g. agent4-deployable")
-    run_args(p)
-
-    p = sub.add_parser("report", help="write report.md and report.html of a run")
-    p.set_defaults(handler=cmd_report)
-    p.add_argument(
-        "--seeds",
-        nargs="*",
-        default=[],
-        metavar="RUN",
-        help="run folders of the same study with other seeds: adds confidence intervals over seeds",
-    )
-    run_args(p)
-
-    p = sub.add_parser(
-        "bench", help="benchmark every part of a step; targets as measured ratios (JSON)"
-    )
-    p.set_defaults(handler=cmd_bench)
-    p.add_argument("--json", default=None, help="write the full results to this file")
-    p.add_argument(
-        "--quick", action="store_true", help="few repeats: checks the harness, not a measurement"
-    )
-    p.add_argument(
-        "--endurance",
-        type=int,
-        default=0,
-        metavar="STEPS",
-        help="also run STEPS env steps in one process: memory growth, leaked PyBullet clients",
-    )
-    _config_args(p)
-    p.add_argument(
-        "--run",
-        default=None,
-        help="a run with a trained M(S_objects): real classifier + agreement check",
-    )
-
-    p = sub.add_parser(
-        "reproduce",
-        help="the whole study, resumable: image sets, classifiers, agents, evaluation, report",
-    )
-    p.set_defaults(handler=cmd_reproduce)
-    _config_args(
-        p,
-        config_help="tiny | quick | standard | paper | a YAML file (default: quick, or the run's "
-        "own config when --run has one); --preset is the same flag",
-        aliases=("--preset",),
-    )
-    p.add_argument("--run", default=None, help="run folder (default: runs/<config>)")
-    p.add_argument(
-        "--jobs",
-        type=_positive_int,
-        default=0,
-        help="stages run at once, each in its own process, when they do not depend on each "
-        "other (default: one per CPU core / classifier.threads); the results do not depend on it",
-    )
-
-    p = sub.add_parser(
-        "sweep",
-        help="the study for several seeds, one run folder per seed, and the across-seed report",
-    )
-    p.set_defaults(handler=cmd_sweep)
-    _config_args(p, config_help="tiny | quick | standard | paper | a YAML file (default: quick)")
-    p.add_argument("--seeds", nargs="+", type=int, required=True, help="e.g. --seeds 0 1 2")
-    p.add_argument("--runs", required=True, help="folder of the seeds' run folders (DIR/seed-K)")
-    p.add_argument(
-        "--local-sequential",
-        action="store_true",
-        help="the seeds one after another on this machine, without Ray (the same run folders "
-        "and report)",
-    )
-    p.add_argument(
-        "--address",
-        default=None,
-        help="the Ray cluster to run on (auto | HOST:PORT | ray://HOST:PORT); default: a local "
-        "Ray sized to this machine",
-    )
-    p.add_argument(
-        "--jobs",
-        type=_positive_int,
-        default=0,
-        help="with --local-sequential: stages run at once within a seed (as reproduce --jobs)",
-    )
-    return parser
-
-
 def _positive_int(text: str) -> int:
     try:
         value = int(text)
@@ -562,6 +344,327 @@ def _positive_int(text: str) -> int:
     if value < 1:
         raise argparse.ArgumentTypeError(f"invalid value {text!r} (allowed: an integer >= 1)")
     return value
+
+
+# ----------------------------------------------------------------------------- the commands
+@dataclass(frozen=True)
+class Arg:
+    """One flag of a command: ``argparse.add_argument``'s names and keywords."""
+
+    names: tuple[str, ...]
+    kwargs: dict[str, Any]
+
+
+def arg(*names: str, **kwargs: Any) -> Arg:
+    return Arg(names, kwargs)
+
+
+@dataclass(frozen=True)
+class ConfigArgs:
+    """``--config`` (a preset or YAML file; ``aliases``: other names of the same flag) and
+    ``--set KEY=VALUE``, which every command that reads a config has."""
+
+    help: str = "preset name or YAML file (default: quick)"
+    aliases: tuple[str, ...] = ()
+
+    def add_to(self, p: argparse.ArgumentParser) -> None:
+        p.add_argument("--config", *self.aliases, dest="config", default=None, help=self.help)
+        add_set_argument(p)
+
+
+CONFIG = ConfigArgs()
+#: a run folder and its config
+RUN = (
+    arg("--run", required=True, help="run folder (created on first use; holds config.yaml)"),
+    CONFIG,
+)
+VIEW = arg(
+    "--view",
+    choices=["full", "hand"],
+    default=None,
+    help="the camera's whole frame or the window around the hand (default: the config's)",
+)
+OBSERVATION = ["paper", "paper_code", "deployable"]
+
+
+@dataclass(frozen=True)
+class Command:
+    """One command: ``name`` is its words (``"classifier train"``, ``"evaluate"``), ``args``
+    its flags in ``--help``'s order."""
+
+    name: str
+    handler: Handler
+    help: str
+    args: tuple[Arg | ConfigArgs, ...] = ()
+
+
+#: the command groups (``nbv <group> <command>``) and what each is for
+GROUPS = {
+    "config": "show configurations and their keys",
+    "objects": "the TEOS L1 object sets",
+    "scene": "render the scene",
+    "dataset": "the image sets S_objects and S_robot",
+    "classifier": "BasicNet classifiers M(S_objects), M(S_robot), M_pre(S_robot)",
+    "agent": "SAC agents of the paper (agent1..agent5)",
+}
+
+#: every command of ``nbv``, declared once: adding a flag is one ``arg(...)`` in its row
+COMMANDS: tuple[Command, ...] = (
+    Command("config show", cmd_config_show, "print the resolved config as YAML", (CONFIG,)),
+    Command("config keys", cmd_config_keys, "list every config key with its default and meaning"),
+    Command(
+        "config policies",
+        cmd_config_policies,
+        "the policies eval.policies allows: what each knows, costs and does (Markdown)",
+        (
+            arg(
+                "--observation",
+                choices=OBSERVATION,
+                default="deployable",
+                help="the agent's observation (what it knows depends on it)",
+            ),
+        ),
+    ),
+    Command(
+        "objects export",
+        cmd_objects_export,
+        "write one binary STL (metres) per class",
+        (
+            arg(
+                "--objects",
+                default="objects",
+                help="the object set: objects | distractors | complete | a mesh folder "
+                "(default: objects)",
+            ),
+            arg("--out", required=True, help="output folder"),
+            CONFIG,
+        ),
+    ),
+    Command(
+        "scene render",
+        cmd_scene_render,
+        "render the object (held by the arm or alone) at given or random poses",
+        (
+            arg("--mode", choices=["robot", "objects"], default=None),
+            arg("--object", default="0", help="class name (Object_03) or index"),
+            arg("--pose", type=float, nargs=7, metavar=("X", "Y", "Z", "QX", "QY", "QZ", "QW")),
+            arg("--random", type=int, metavar="N", help="N random poses in the action box"),
+            arg("--seed", type=int, default=0),
+            arg("--size", type=int, default=None, help="image size in pixels"),
+            VIEW,
+            arg("--out", required=True, help="PNG file (numbered when --random N > 1)"),
+            arg("--info", action="store_true", help="print one JSON line per image"),
+            CONFIG,
+        ),
+    ),
+    Command(
+        "scene grid",
+        cmd_scene_grid,
+        "contact sheet of every object, both modes, same poses",
+        (
+            arg("--out", required=True),
+            arg("--poses", type=int, default=4),
+            arg("--seed", type=int, default=0),
+            arg("--size", type=int, default=96),
+            VIEW,
+            CONFIG,
+        ),
+    ),
+    Command(
+        "dataset generate",
+        cmd_dataset_generate,
+        "render the image sets (parallel, resumable)",
+        RUN,
+    ),
+    Command(
+        "dataset export-png",
+        cmd_dataset_export_png,
+        "write <set>/<split>/<class>/*.png (ImageFolder layout)",
+        (
+            *RUN,
+            arg("--out", required=True),
+            arg("--sets", nargs="*", choices=["objects", "robot"]),
+        ),
+    ),
+    Command(
+        "classifier train",
+        cmd_classifier_train,
+        "train one or more models (resumable)",
+        (
+            arg("--model", nargs="+", choices=["objects", "robot", "robot_pre"], required=True),
+            *RUN,
+        ),
+    ),
+    Command(
+        "classifier evaluate",
+        cmd_classifier_evaluate,
+        "accuracy table, confusion matrices, UMAP figures",
+        RUN,
+    ),
+    Command(
+        "agent train",
+        cmd_agent_train,
+        "train (or resume) one agent",
+        (
+            arg("--agent", required=True, help="agent1 .. agent5 (the paper's table)"),
+            arg(
+                "--n-envs",
+                type=int,
+                default=None,
+                help="parallel environments (subprocesses); default agent.n_envs",
+            ),
+            arg(
+                "--observation",
+                choices=OBSERVATION,
+                default=None,
+                help="observation (default: the preset's, paper); others train under "
+                "<agent>-<observation>",
+            ),
+            *RUN,
+        ),
+    ),
+    Command(
+        "evaluate",
+        cmd_evaluate,
+        "evaluate an agent and the baselines on the same start poses",
+        (arg("--agent", required=True, help="agent1 .. agent5, or e.g. agent4-deployable"), *RUN),
+    ),
+    Command(
+        "report",
+        cmd_report,
+        "write report.md and report.html of a run",
+        (
+            arg(
+                "--seeds",
+                nargs="*",
+                default=[],
+                metavar="RUN",
+                help="run folders of the same study with other seeds: adds confidence "
+                "intervals over seeds",
+            ),
+            *RUN,
+        ),
+    ),
+    Command(
+        "results",
+        cmd_results,
+        "write a results document (docs/RESULTS.md) from run folders: one section per study",
+        (
+            arg(
+                "--runs",
+                nargs="+",
+                required=True,
+                metavar="RUN",
+                help="run folders; those that differ only in their seed are one study",
+            ),
+            arg("--out", required=True, help="the Markdown file to write"),
+        ),
+    ),
+    Command(
+        "bench",
+        cmd_bench,
+        "benchmark every part of a step; targets as measured ratios (JSON)",
+        (
+            arg("--json", default=None, help="write the full results to this file"),
+            arg(
+                "--quick",
+                action="store_true",
+                help="few repeats: checks the harness, not a measurement",
+            ),
+            arg(
+                "--endurance",
+                type=int,
+                default=0,
+                metavar="STEPS",
+                help="also run STEPS env steps in one process: memory growth, leaked PyBullet "
+                "clients",
+            ),
+            CONFIG,
+            arg(
+                "--run",
+                default=None,
+                help="a run with a trained M(S_objects): real classifier + agreement check",
+            ),
+        ),
+    ),
+    Command(
+        "reproduce",
+        cmd_reproduce,
+        "the whole study, resumable: image sets, classifiers, agents, evaluation, report",
+        (
+            ConfigArgs(
+                help="tiny | quick | standard | paper | a YAML file (default: quick, or the "
+                "run's own config when --run has one); --preset is the same flag",
+                aliases=("--preset",),
+            ),
+            arg("--run", default=None, help="run folder (default: runs/<config>)"),
+            arg(
+                "--jobs",
+                type=_positive_int,
+                default=0,
+                help="stages run at once, each in its own process, when they do not depend on "
+                "each other (default: one per CPU core / classifier.threads); the results do "
+                "not depend on it",
+            ),
+        ),
+    ),
+    Command(
+        "sweep",
+        cmd_sweep,
+        "the study for several seeds, one run folder per seed, and the across-seed report",
+        (
+            ConfigArgs(help="tiny | quick | standard | paper | a YAML file (default: quick)"),
+            arg("--seeds", nargs="+", type=int, required=True, help="e.g. --seeds 0 1 2"),
+            arg("--runs", required=True, help="folder of the seeds' run folders (DIR/seed-K)"),
+            arg(
+                "--local-sequential",
+                action="store_true",
+                help="the seeds one after another on this machine, without Ray (the same run "
+                "folders and report)",
+            ),
+            arg(
+                "--address",
+                default=None,
+                help="the Ray cluster to run on (auto | HOST:PORT | ray://HOST:PORT); default: "
+                "a local Ray sized to this machine",
+            ),
+            arg(
+                "--jobs",
+                type=_positive_int,
+                default=0,
+                help="with --local-sequential: stages run at once within a seed (as reproduce "
+                "--jobs)",
+            ),
+        ),
+    ),
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """``nbv``'s parser, made from :data:`GROUPS` and :data:`COMMANDS`."""
+    parser = _Parser(prog="nbv", description=__doc__.splitlines()[0] if __doc__ else None)
+    parser.add_argument("--version", action="store_true", help="print the version and exit")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    groups: dict[str, argparse._SubParsersAction] = {}
+    for command in COMMANDS:
+        words = command.name.split()
+        if len(words) == 1:
+            parent = sub
+        else:
+            if words[0] not in groups:
+                g = sub.add_parser(words[0], help=GROUPS[words[0]])
+                groups[words[0]] = g.add_subparsers(
+                    dest="subcommand", metavar="SUBCOMMAND", required=True
+                )
+            parent = groups[words[0]]
+        p = parent.add_parser(words[-1], help=command.help, description=command.help)
+        p.set_defaults(handler=command.handler)
+        for a in command.args:
+            if isinstance(a, ConfigArgs):
+                a.add_to(p)
+            else:
+                p.add_argument(*a.names, **a.kwargs)
+    return parser
 
 
 def _terminated(signum: int, frame: object) -> None:

@@ -55,3 +55,57 @@ def machine_info(libraries: bool = True) -> dict[str, Any]:
             except metadata.PackageNotFoundError:
                 info[dist.replace("-", "_")] = None
     return info
+
+
+def source_commit() -> tuple[str | None, bool | None]:
+    """The git commit of the nbv source that runs, and whether tracked files differ from it
+    (None, None: not a git checkout, e.g. an installed wheel, or no git)."""
+    import subprocess
+
+    root = Path(__file__).resolve().parents[2]
+    if not (root / ".git").exists():
+        return None, None
+    try:
+        commit = subprocess.run(
+            ["git", "-C", str(root), "rev-parse", "HEAD"],
+            capture_output=True,
+            text=True,
+            timeout=10,
+            check=True,
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True,
+            text=True,
+            timeout=10,
+            check=True,
+        ).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return None, None
+    return commit or None, bool(dirty)
+
+
+def provenance() -> dict[str, Any]:
+    """What a stage's results were made by: nbv's version and source commit, the machine (CPU,
+    cores, GPU) and the date (UTC), as ``provenance.json`` keeps it per stage."""
+    import datetime
+
+    commit, dirty = source_commit()
+    cuda = None
+    try:
+        import torch
+
+        cuda = torch.cuda.get_device_name(0) if torch.cuda.is_available() else None
+    except ImportError:  # pragma: no cover (torch is a dependency)
+        pass
+    from nbv import __version__
+
+    return {
+        "nbv": __version__,
+        "commit": commit,
+        "dirty": dirty,
+        "processor": processor_name(),
+        "cpu_cores": os.cpu_count(),
+        "cuda": cuda,
+        "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+    }

@@ -287,6 +287,11 @@ class RunLayout:
         return self.root / "wall_time.json"
 
     @property
+    def provenance(self) -> Path:
+        """What made each stage's results: nbv's version and commit, the machine, the date."""
+        return self.root / "provenance.json"
+
+    @property
     def timings_lock(self) -> Path:
         """Held while a stage adds its time to ``timings.json`` or ``wall_time.json``."""
         return self.root / ".timings.lock"

@@ -5,7 +5,7 @@ In robot mode the env step (IK, render, classifier forward: 4-7 ms) and the [64,
 (~6 ms) each keep one core busy, so on two cores the two can run at once:
 
 - :class:`OverlappedSAC` defers each ``train()`` that ``learn()`` asks for instead of running it;
-- :class:`OverlappedVecEnv` sends the next actions to its worker processes (``step_async``),
+- :class:`nbv.env.vec.OverlappedVecEnv` sends the next actions to its worker processes (``step_async``),
   runs the deferred gradient steps while the workers move, render and classify, then collects
   the step (``step_wait``).
 
@@ -20,13 +20,11 @@ learns beside the serial loop.
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from typing import Any
 
-import numpy as np
 from stable_baselines3 import SAC
-from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
-from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
+
+from nbv.env.vec import OverlappedVecEnv
 
 
 class DeferredUpdates:
@@ -71,27 +69,6 @@ def overlapped(algo: type) -> type:
     if algo not in _OVERLAPPED:
         _OVERLAPPED[algo] = type(f"Overlapped{algo.__name__}", (DeferredUpdates, algo), {})
     return _OVERLAPPED[algo]
-
-
-class OverlappedVecEnv(VecEnvWrapper):
-    """Runs ``during_step()`` (set by :class:`OverlappedSAC`) between sending the actions to the
-    workers and collecting their results. ``venv`` must step in other processes (a
-    SubprocVecEnv or BatchedVecEnv), else nothing overlaps."""
-
-    def __init__(self, venv: VecEnv, during_step: Callable[[], Any] | None = None) -> None:
-        super().__init__(venv)
-        self.during_step = during_step
-
-    def reset(self) -> VecEnvObs:
-        return self.venv.reset()
-
-    def step_async(self, actions: np.ndarray) -> None:
-        self.venv.step_async(actions)
-        if self.during_step is not None:
-            self.during_step()
-
-    def step_wait(self) -> VecEnvStepReturn:
-        return self.venv.step_wait()
 
 
 def flush(model: Any) -> None:

@@ -199,7 +199,7 @@ def make_vec_env(
 ) -> Any:
     """``n`` envs (default ``agent.n_envs``), env i seeded ``seed + 1000 i``: one DummyVecEnv env,
     or subprocesses (``n > 1`` or ``agent.overlap``), or a BatchedVecEnv (``kind``, default
-    :func:`vec_env_kind`); with ``agent.overlap`` in an :class:`~nbv.agent.overlap.
+    :func:`vec_env_kind`); with ``agent.overlap`` in an :class:`~nbv.env.vec.
     OverlappedVecEnv`. ``classifier`` and ``monitor`` as in :func:`make_env_fn`."""
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor
 
@@ -231,7 +231,7 @@ def make_vec_env(
         ]
         vec = SubprocVecEnv(fns, start_method="spawn") if subprocess else DummyVecEnv(fns)
     if cfg.agent.overlap:  # its OverlappedSAC runs the updates while the workers step
-        from nbv.agent.overlap import OverlappedVecEnv
+        from nbv.env.vec import OverlappedVecEnv
 
         vec = OverlappedVecEnv(vec)
     return vec

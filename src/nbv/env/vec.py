@@ -21,7 +21,7 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-from stable_baselines3.common.vec_env import SubprocVecEnv
+from stable_baselines3.common.vec_env import SubprocVecEnv, VecEnv, VecEnvWrapper
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
 
 from nbv.env.nbv_env import ProbabilityModel
@@ -136,3 +136,24 @@ class BatchedVecEnv(SubprocVecEnv):
                 obs[i] = o
                 self.reset_infos[i] = inf
         return np.stack(obs), rewards, dones, infos
+
+
+class OverlappedVecEnv(VecEnvWrapper):
+    """Runs ``during_step()`` (set by :class:`nbv.agent.overlap.OverlappedSAC`) between sending the actions to the
+    workers and collecting their results. ``venv`` must step in other processes (a
+    SubprocVecEnv or BatchedVecEnv), else nothing overlaps."""
+
+    def __init__(self, venv: VecEnv, during_step: Callable[[], Any] | None = None) -> None:
+        super().__init__(venv)
+        self.during_step = during_step
+
+    def reset(self) -> VecEnvObs:
+        return self.venv.reset()
+
+    def step_async(self, actions: np.ndarray) -> None:
+        self.venv.step_async(actions)
+        if self.during_step is not None:
+            self.during_step()
+
+    def step_wait(self) -> VecEnvStepReturn:
+        return self.venv.step_wait()

@@ -129,16 +129,14 @@ class LearnedAgent(Policy):
 
 
 def policy_names() -> tuple[str, ...]:
-    """The registered policies' names (the built-in baselines imported first): the default of
-    ``eval.policies`` and what it allows."""
-    import nbv.policies.baselines  # noqa: F401  (registers the built-in baselines)
-
+    """The registered policies' names: the default of ``eval.policies`` and what it allows.
+    The built-in baselines are registered already: importing this module runs the package's
+    ``__init__``, which imports :mod:`nbv.policies.baselines`."""
     return tuple(POLICIES)
 
 
 def find(name: str) -> type[Policy] | None:
     """The registered class of ``name``, None if there is none (a name of an older run)."""
-    policy_names()
     return POLICIES.get(name)
 
 

@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from nbv.io import atomic_write_json
+from nbv.machine import provenance
 from nbv.run import RunLayout
 
 
@@ -30,3 +31,9 @@ def record_time(run: Path, stage: str, seconds: float, path: Path | None = None)
         data: dict[str, Any] = read_json(path, "stage timings") if path.exists() else {}
         data[stage] = round(float(data.get(stage, 0.0)) + seconds, 2)
         atomic_write_json(path, data)
+        if path == layout.timings:  # what made this stage's results (the last call's)
+            made: dict[str, Any] = (
+                read_json(layout.provenance, "provenance") if layout.provenance.exists() else {}
+            )
+            made[stage] = provenance()
+            atomic_write_json(layout.provenance, made)

@@ -19,7 +19,6 @@ def agent_config(
 ) -> tuple[str, ExperimentConfig]:
     """The run's config with an agent preset (agent1..agent5) on top, optionally with another
     observation; returns the agent's folder name (``agent4`` or ``agent4-deployable``)."""
-    from nbv.agent.sac import check_agent_name
     from nbv.run import overlay
 
     base, _, suffix = agent.partition("-")
@@ -59,3 +58,13 @@ def train_agent(
     summary = train(acfg, run, name, log=log)
     record_time(run, f"agent_{name}", time.perf_counter() - t0)
     return summary
+
+
+def check_agent_name(name: str) -> None:
+    from nbv.config import preset_names
+
+    base = name.split("-")[0]
+    if not base.startswith("agent") or base not in preset_names():
+        raise ConfigError(
+            f"--agent: invalid value {name!r} (allowed: agent1, agent2, agent3, agent4, agent5)"
+        )

@@ -53,7 +53,7 @@ def _reusable(files: Any, policy: str, inputs: dict[str, Any]) -> tuple[dict[str
 
 def evaluation_starts_config(acfg: ExperimentConfig) -> ExperimentConfig:
     """The config the evaluation's start poses are drawn with: the validation starts' draw
-    (:func:`nbv.agent.sac.validation_starts`) from another seed, ``eval.episodes_per_object``
+    (:func:`nbv.agent.validation.validation_starts`) from another seed, ``eval.episodes_per_object``
     per object, so they are disjoint from the validation starts and the training episodes'
     (tests/test_protocol.py)."""
     return with_overrides(
@@ -72,7 +72,7 @@ def evaluate_agent(cfg: ExperimentConfig, run: Path, agent: str) -> EvalSummary:
     A policy's metrics are reused on a rerun only while the files they came from are unchanged
     (the classifier's and the agent's checkpoint hashes are stored with them).
     """
-    from nbv.agent.sac import validation_starts
+    from nbv.agent.validation import validation_starts
     from nbv.env import NextBestViewEnv
 
     name, acfg = agent_config(cfg, agent)

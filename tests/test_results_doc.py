@@ -1,0 +1,56 @@
+"""docs/RESULTS.md is generated from run folders (``nbv results``): studies grouped by config,
+each with what made it."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+
+def _run(tiny_run: Path, folder: Path, sets: list[str]) -> Path:
+    from nbv.run import open_run
+
+    run, _ = open_run(folder, "tiny", sets)
+    shutil.copytree(tiny_run / "images", run / "images")
+    return run
+
+
+def test_each_stage_records_what_made_it(tmp_path: Path):
+    from nbv.run import RunLayout
+    from nbv.stages import record_time
+
+    record_time(tmp_path, "dataset", 1.5)
+    made = json.loads(RunLayout(tmp_path).provenance.read_text())
+    assert set(made) == {"dataset"}
+    assert set(made["dataset"]) == {
+        "nbv", "commit", "dirty", "processor", "cpu_cores", "cuda", "date"
+    }  # fmt: skip
+    assert made["dataset"]["cpu_cores"] >= 1
+
+
+def test_results_document_groups_runs_into_studies_and_says_what_made_them(
+    tiny_run: Path, tmp_path: Path
+):
+    from nbv.cli import main
+    from nbv.stages import record_time
+
+    a = _run(tiny_run, tmp_path / "a", [])
+    b = _run(tiny_run, tmp_path / "b", ["seed=1"])
+    c = _run(tiny_run, tmp_path / "c", ["eval.steps=2"])
+    record_time(a, "dataset", 60.0)
+    out = tmp_path / "RESULTS.md"
+    assert main(["results", "--runs", str(a), str(b), str(c), "--out", str(out)]) == 0
+    text = out.read_text()
+    assert f"`nbv results --runs {a} {b} {c} --out {out}`" in text  # the command that made it
+    sections = text.split("\n## ")[1:]
+    assert [s.splitlines()[0] for s in sections] == [
+        "The tiny preset, seeds 0, 1",
+        "The tiny preset, seeds 0",
+    ]
+    rows = {line.split(" | ")[1]: line for line in text.splitlines() if line.startswith("| 0 | `")}
+    assert "| yes |" in rows[f"`{a}`"]  # the preset as it is now
+    assert "| no (eval.steps: run has 2, the preset now 3) |" in rows[f"`{c}`"]
+    assert "not recorded" not in rows[f"`{a}`"] and "cores" in rows[f"`{a}`"]
+    assert "not recorded (made before provenance.json)" in rows[f"`{c}`"]
+    assert "| 0 | 1.0 | - |" in text  # a's stages summed: 60 s
