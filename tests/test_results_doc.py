@@ -54,3 +54,10 @@ def test_results_document_groups_runs_into_studies_and_says_what_made_them(
     assert "not recorded" not in rows[f"`{a}`"] and "cores" in rows[f"`{a}`"]
     assert "not recorded (made before provenance.json)" in rows[f"`{c}`"]
     assert "| 0 | 1.0 | - |" in text  # a's stages summed: 60 s
+
+
+def test_the_results_document_in_docs_is_the_commands_output():
+    text = (Path(__file__).resolve().parents[1] / "docs" / "RESULTS.md").read_text()
+    first = text.split("\n## ", 1)[0]
+    assert "by `nbv results --runs " in first and "do not edit it by hand" in first
+    assert "\n## The quick preset, seeds " in text  # the README's main job is in it

@@ -14,7 +14,7 @@ update older than in the serial loop. Nothing else does: every update samples th
 buffer (transition t is stored before its update runs), there is one update per env step, and
 the state seen by the callbacks (validation, checkpoints) is the serial loop's at the same step.
 A checkpoint runs the deferred update first (:meth:`OverlappedSAC.flush`), so a resumed run
-continues as the uninterrupted one. docs/PERFORMANCE.md has the speed; docs/RESULTS.md how it
+continues as the uninterrupted one. docs/PERFORMANCE.md has the speed; the lab notebook in git (docs/RESULTS.md of 0fe9f6c) how it
 learns beside the serial loop.
 """
 

@@ -53,7 +53,7 @@ def _made_by(run: Path) -> tuple[str, str, str]:
     """(commits, machines, dates) of a run's stages from ``provenance.json``."""
     path = RunLayout(run).provenance
     if not path.exists():
-        return ("not recorded (made before provenance.json)",) * 3
+        return "not recorded (made before provenance.json)", "-", "-"
     made: dict[str, dict[str, Any]] = read_json(path, "provenance")
     commits = sorted(
         {

@@ -24,8 +24,7 @@ classifier:
   # seeds; this, 42.6 %: docs/CLASSIFIER.md)
   finetune_epochs: 10
   finetune_lr_step_epochs: 8
-# The agents' env: chosen by issue 30's search at this preset (docs/RESULTS.md, "What makes the
-# deployable agent learn"), on the validation starts only, over five search seeds (100-104):
+# The agents' env: chosen by issue 30's search at this preset (docs/SEARCH.md), on the validation starts only, over five search seeds (100-104):
 # paid for what a view adds to the fused decision (fused_gain; the label in the reward only),
 # observing the fused belief, the last step (refused? the time left) and which sides of the
 # object were seen (view_memory), commanding a turn and shift relative to the current pose

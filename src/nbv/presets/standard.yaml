@@ -6,8 +6,8 @@
 # Unlike the paper, the agents are paid for what a view adds to the fused decision
 # (env.reward: fused_gain; the label in the reward only) and their best model is picked by the
 # fused decision's validation C_diff (agent.select_by: auto): with the paper's per-view reward
-# the deployable robot-mode agent did not beat random views (docs/RESULTS.md, "Agents that
-# learn"). `--set env.reward=cdiff` gives the paper's reward at this scale.
+# the deployable robot-mode agent did not beat random views (the 2026-12-19 studies: git show
+# 0fe9f6c:docs/RESULTS.md, "Agents that learn"). `--set env.reward=cdiff` gives the paper's reward at this scale.
 name: standard
 scene:
   camera:
