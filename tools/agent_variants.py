@@ -296,6 +296,62 @@ LABEL_FREE = ("random", "sweep", "fixed_tour")
 SEARCH_KS = (1, 2, 3, 10)
 
 
+#: issue 30's second criterion, named before the standard search ran: the validation C_diff of
+#: the fused decision after each of the first three actions, averaged over k (the goal is at
+#: k <= 3; the training's own criterion is the decision after the last action)
+VALIDATION_KS = (1, 2, 3)
+
+
+def validation_by_k(run: Path, agent: str, ks: tuple[int, ...] = VALIDATION_KS) -> dict:
+    """The best model of ``agent`` in ``run`` on the run's validation starts (the training's
+    validation env and episodes, never the evaluation's): the fused decision's C_diff after
+    each k of ``ks`` (per object, then over objects, as the training's validation), and their
+    mean (``mean_k``); kept in ``agents/<agent>/validation_by_k.json``."""
+    import numpy as np
+
+    from nbv.agent.backend import load_policy
+    from nbv.agent.validation import validation_starts
+    from nbv.classifier.metrics import confidence_difference
+    from nbv.env import NextBestViewEnv
+    from nbv.io import atomic_write_json
+    from nbv.run import RunLayout, open_run
+    from nbv.stages.agents import agent_config
+
+    layout = RunLayout(run)
+    cache = layout.agent(agent).dir / "validation_by_k.json"
+    if cache.exists():
+        return json.loads(cache.read_text())
+    _, cfg = open_run(run)
+    name, acfg = agent_config(cfg, agent)
+    env = NextBestViewEnv(acfg, run=run, threads=1)
+    try:
+        starts = validation_starts(acfg, env.n_classes, layout.validation_starts(acfg.scene.mode))
+        model = load_policy(layout.agent(name).best, acfg, env, "retrain it")
+        n = int(starts["object"].max()) + 1
+        per: dict[int, list[list[float]]] = {k: [[] for _ in range(n)] for k in ks}
+        for obj, pose in zip(starts["object"], starts["pose"], strict=True):
+            obs, info = env.reset(options={"object": int(obj), "pose": pose})
+            value = 0.0
+            for t in range(1, max(ks) + 1):
+                action, _ = model.predict(obs, deterministic=True)
+                obs, _, terminated, _, info = env.step(action)
+                value = float(
+                    confidence_difference(info["fused_probabilities"], info["true_class"])
+                )
+                if t in ks:
+                    per[t][int(obj)].append(value)
+                if terminated:  # the episode's decision stays what it was for the later k
+                    for later in (k for k in ks if k > t):
+                        per[later][int(obj)].append(value)
+                    break
+    finally:
+        env.close()
+    out = {f"k{k}": float(np.mean([np.mean(v) for v in per[k]])) for k in ks}
+    out["mean_k"] = float(np.mean([out[f"k{k}"] for k in ks]))
+    atomic_write_json(cache, out)
+    return out
+
+
 def search_summary(roots: list[Path]) -> str:
     """Issue 30's table: per variant over the seeds (--root folders) that have it, the
     selection criterion (the best validation C_diff of the fused decision, on the validation
@@ -323,12 +379,13 @@ def search_summary(roots: list[Path]) -> str:
         "Strongest label-free baseline per seed: "
         + ", ".join(f"{r.name}: {b}" for r, (b, _) in strongest.items()),
         "",
-        "| variant | seeds | validation fused C_diff | "
+        "| variant | seeds | validation fused C_diff | validation fused C_diff, mean over "
+        f"k = {', '.join(map(str, VALIDATION_KS))} | "
         + " | ".join(f"agent fused after {k}" for k in SEARCH_KS)
         + " | "
         + " | ".join(f"agent - strongest ({k})" for k in SEARCH_KS)
         + " | refused | new views |",
-        "|---|---|---|" + "---|" * (2 * len(SEARCH_KS) + 2),
+        "|---|---|---|---|" + "---|" * (2 * len(SEARCH_KS) + 2),
     ]
     for name in VARIANTS:
         agent = AGENTS.get(name, AGENT)
@@ -340,6 +397,7 @@ def search_summary(roots: list[Path]) -> str:
             layout = RunLayout(root / name)
             t = TrainingSummary.load(layout.agent(agent).training)
             per.setdefault("val", []).append(t.best_validation_fused_cdiff)
+            per.setdefault("val_k", []).append(validation_by_k(root / name, agent)["mean_k"])
             m = load_policy_metrics(layout.evaluation(agent).metrics("agent"))
             fused = m["accuracy_vs_actions"]["fused"]
             for k in SEARCH_KS:
@@ -349,8 +407,9 @@ def search_summary(roots: list[Path]) -> str:
             per.setdefault("refused", []).append(m["refused_actions"])
             per.setdefault("views", []).append(m["new_views_per_episode"])
         val = _mean_ci(per["val"], signed=True, scale=1, digits=3)  # C_diff, not %
+        val_k = _mean_ci(per["val_k"], signed=True, scale=1, digits=3)
         lines.append(
-            f"| {name} | {len(runs)} | {val} | "
+            f"| {name} | {len(runs)} | {val} | {val_k} | "
             + " | ".join(_mean_ci(per[f"f{k}"]) for k in SEARCH_KS)
             + " | "
             + " | ".join(
