@@ -27,6 +27,10 @@ def test_each_stage_records_what_made_it(tmp_path: Path):
         "nbv", "commit", "dirty", "processor", "cpu_cores", "cuda", "date"
     }  # fmt: skip
     assert made["dataset"]["cpu_cores"] >= 1
+    # a damaged provenance.json does not stop the next stage: it is started again
+    RunLayout(tmp_path).provenance.write_bytes(b"\x00garbage")
+    record_time(tmp_path, "classifier_objects", 2.0)
+    assert set(json.loads(RunLayout(tmp_path).provenance.read_text())) == {"classifier_objects"}
 
 
 def test_results_document_groups_runs_into_studies_and_says_what_made_them(

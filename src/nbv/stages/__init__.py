@@ -32,8 +32,19 @@ def record_time(run: Path, stage: str, seconds: float, path: Path | None = None)
         data[stage] = round(float(data.get(stage, 0.0)) + seconds, 2)
         atomic_write_json(path, data)
         if path == layout.timings:  # what made this stage's results (the last call's)
-            made: dict[str, Any] = (
-                read_json(layout.provenance, "provenance") if layout.provenance.exists() else {}
-            )
-            made[stage] = provenance()
-            atomic_write_json(layout.provenance, made)
+            atomic_write_json(layout.provenance, {**_provenance(layout), stage: provenance()})
+
+
+def _provenance(layout: RunLayout) -> dict[str, Any]:
+    """``provenance.json`` as it is; a damaged one (it says nothing a stage needs) is started
+    again rather than stopping the stage that has just done its work."""
+    from nbv.errors import DataError
+    from nbv.io import read_json
+
+    if not layout.provenance.exists():
+        return {}
+    try:
+        made = read_json(layout.provenance, "provenance")
+    except DataError:
+        return {}
+    return made if isinstance(made, dict) else {}
