@@ -336,8 +336,14 @@ def test_the_seed_table_names_the_strongest_label_free_baseline_over_the_runs(tm
         )
     lines = seed_table(runs)
     # fixed_tour: mean 0.683 over the runs, random 0.617; greedy is higher but not label-free
-    assert lines[0].startswith("Each deployable agent minus its strongest label-free baseline")
-    table = lines[: lines.index("", 4)]
+    # first the verdict in one sentence: the interval over the seeds reaches below zero
+    assert lines[0] == (
+        "Over 3 seeds: a5 does not beat fixed_tour, the strongest label-free baseline, at every "
+        "k: it shows no detected difference after k = 1 actions (95 % t-intervals over the "
+        "seeds of the paired differences)."
+    )
+    assert lines[2].startswith("Each deployable agent minus its strongest label-free baseline")
+    table = lines[: lines.index("", 6)]
     rows = [line for line in table if line.startswith("| a5 |")]
     # +10, +20, +5 points: mean +11.7, the t-interval over 3 runs reaches below zero
     assert rows == ["| a5 | fixed_tour | 3 | +10.0, +20.0, +5.0: +11.7 [-7.3, +30.6] |"]

@@ -245,6 +245,7 @@ def seed_table(runs: list[Path]) -> list[str]:
     if strongest and diffs:
         head_rows = {a: {p: diffs[a][p]} for a, p in strongest.items() if p in diffs.get(a, {})}
         lines = [
+            *_seed_verdicts(head_rows, ks),
             "Each deployable agent minus its strongest label-free baseline (no label, no simulator "
             "look-ahead; the one with the highest mean fused accuracy after all actions over the "
             "runs), points of fused accuracy after k actions, paired on each run's start poses: "
@@ -270,6 +271,25 @@ def seed_table(runs: list[Path]) -> list[str]:
             *_seed_rows(diffs, ks, _difference_cell),
         ]
     return lines + [""]
+
+
+def _seed_verdicts(head_rows: dict[str, dict[str, list[list[float]]]], ks: list[int]) -> list[str]:
+    """One plain sentence per deployable agent: after which k it beats its strongest label-free
+    baseline over the runs (the 95 % t-interval over seeds above zero), trails it, or neither
+    (:func:`_verdict`); none with fewer than two runs (no interval)."""
+    out = []
+    for agent, by_policy in sorted(head_rows.items()):
+        for policy, curves in by_policy.items():
+            cis = [(k, _t_interval([c[k] for c in curves])) for k in ks]
+            diffs = [
+                (k, {"difference": ci[0], "ci95": [ci[1], ci[2]]})
+                for k, ci in cis
+                if ci is not None
+            ]
+            if diffs:
+                why = "95 % t-intervals over the seeds of the paired differences"
+                out += [f"Over {len(curves)} seeds: " + _verdict(agent, policy, diffs, why), ""]
+    return out
 
 
 def _strongest_over_runs(
@@ -486,7 +506,12 @@ def _diff_cell(d: dict[str, Any] | None) -> str:
     return f"**{cell}**" if d["ci95"][0] > 0 else cell
 
 
-def _verdict(agent: str, best: str, diffs: list[tuple[int, dict[str, Any]]]) -> str:
+def _verdict(
+    agent: str,
+    best: str,
+    diffs: list[tuple[int, dict[str, Any]]],
+    intervals: str = "paired 95 % intervals over the start poses",
+) -> str:
     """One plain sentence: after which action counts the agent beats ``best`` (paired interval
     above zero), trails it (below zero), or neither."""
     ahead = [k for k, d in diffs if d["ci95"][0] > 0]
@@ -505,7 +530,7 @@ def _verdict(agent: str, best: str, diffs: list[tuple[int, dict[str, Any]]]) -> 
     return (
         f"{agent} does not beat {best}, the strongest label-free baseline, at every k: it "
         + "; ".join(parts)
-        + " actions (paired 95 % intervals over the start poses)."
+        + f" actions ({intervals})."
     )
 
 
