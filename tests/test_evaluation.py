@@ -375,3 +375,37 @@ def test_a_delta_mode_agent_is_evaluated_beside_the_baselines(tiny_run, tmp_path
                 (r["object"], r["x"], r["qw"]) for r in csv.DictReader(fh) if r["step"] == "0"
             ]
     assert starts["agent"] == starts["random"] == starts["sweep"]
+
+
+def test_agents_of_a_mode_share_their_baselines_episodes(tiny_run, tmp_path, capsys):
+    """The baselines of agent4's evaluation are agent4-deployable's too (the same scene, env
+    and starts; only the observation differs): evaluated once, copied byte for byte. An agent
+    of another scene mode (agent1, robot mode) evaluates its own."""
+    import shutil
+
+    from nbv.run import RunLayout, open_run
+    from nbv.stages.evaluation import baselines_key, evaluate_agent, evaluation_config
+
+    run, cfg = open_run(
+        tmp_path / "run", "tiny", ["eval.policies=[random, sweep]", "eval.episodes_per_object=1"]
+    )
+    for sub in ("images", "classifiers"):
+        shutil.copytree(tiny_run / sub, run / sub)
+    key = {
+        a: baselines_key(evaluation_config(cfg, a)[1])
+        for a in ("agent4", "agent4-deployable", "agent1")
+    }
+    assert key["agent4"] == key["agent4-deployable"] != key["agent1"]
+    evaluate_agent(cfg, run, "agent4")
+    capsys.readouterr()
+    evaluate_agent(cfg, run, "agent4-deployable")
+    assert (
+        "[eval agent4-deployable/random] the same episodes as agent4's" in capsys.readouterr().out
+    )
+    layout = RunLayout(run)
+    for policy in ("random", "sweep"):
+        for f in ("steps", "metrics"):
+            a = getattr(layout.evaluation("agent4"), f)(policy).read_bytes()
+            assert a == getattr(layout.evaluation("agent4-deployable"), f)(policy).read_bytes()
+    evaluate_agent(cfg, run, "agent1")
+    assert "the same episodes" not in capsys.readouterr().out

@@ -350,13 +350,17 @@ def test_study_tasks_run_each_stage_after_what_it_reads():
         "classifier robot_pre",
         "classifier_evaluation",
         *(f"agent {a}" for a in agents),
+        "baselines agent4",  # one per scene mode: its agents share their baselines' episodes
+        "baselines agent5",
         *(f"evaluation {a}" for a in agents),
     ]
     needs = {t.name: set(t.needs) for t in tasks}
     assert needs["classifier robot_pre"] == {"classifier objects"}
     assert needs["agent agent4-deployable"] == {"classifier objects"}
     assert needs["agent agent5-deployable"] == {"classifier robot_pre", "agent agent4-deployable"}
-    assert needs["evaluation agent5"] == {"agent agent5"}
+    assert needs["baselines agent5"] == {"classifier robot_pre"}  # beside the agents' training
+    assert needs["evaluation agent5"] == {"agent agent5", "baselines agent5"}
+    assert needs["evaluation agent5-deployable"] == {"agent agent5-deployable", "baselines agent5"}
     for i, task in enumerate(tasks):  # one job runs them in list order: a topological order
         assert set(task.needs) <= set(names[:i])
 

@@ -60,7 +60,7 @@ def stage_resources(cfg: ExperimentConfig, kind: str, cluster_has_gpu: bool) -> 
     if kind == "agent":
         cpus = cfg.agent.n_envs + (1 if cfg.agent.overlap else 0)
         return {"num_cpus": float(cpus), "num_gpus": GPU_SHARE_SMALL if gpu else 0.0}
-    if kind == "evaluation":
+    if kind in ("evaluation", "baselines"):
         return {"num_cpus": 1.0, "num_gpus": GPU_SHARE_SMALL if gpu else 0.0}
     if kind == "report":
         return {"num_cpus": 1.0, "num_gpus": 0.0}

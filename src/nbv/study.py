@@ -16,7 +16,12 @@ from nbv.run import RunLayout
 from nbv.stages import log, record_time
 from nbv.stages.agents import agent_config, train_agent
 from nbv.stages.classifiers import MODEL_TRAIN_SET, evaluate_classifiers, train_model
-from nbv.stages.evaluation import evaluate_agent
+from nbv.stages.evaluation import (
+    baselines_key,
+    evaluate_agent,
+    evaluate_baselines,
+    evaluation_config,
+)
 from nbv.stages.images import generate_dataset
 
 
@@ -26,7 +31,15 @@ class Task:
     agent folder, ``needs`` the names of the tasks it reads from. :func:`study_tasks` lists those
     between the image sets and the report (the two stages every other one waits for)."""
 
-    kind: Literal["images", "classifier", "classifier_evaluation", "agent", "evaluation", "report"]
+    kind: Literal[
+        "images",
+        "classifier",
+        "classifier_evaluation",
+        "agent",
+        "baselines",
+        "evaluation",
+        "report",
+    ]
     arg: str = ""
     needs: tuple[str, ...] = ()
 
@@ -37,9 +50,12 @@ class Task:
 
 def study_tasks(cfg: ExperimentConfig) -> list[Task]:
     """The study after the image sets, in the order one job runs it: the three classifiers, their
-    evaluation, the agents, then each agent's evaluation with the baselines. ``needs`` is what
+    evaluation, the agents, the baselines, then each agent's evaluation. ``needs`` is what
     each stage reads: a classifier (M_pre starts from M(S_objects)), an agent (agent5 starts
-    from agent4), so stages without a path between them may run at once."""
+    from agent4), so stages without a path between them may run at once. The baselines of the
+    agents that share them (:func:`nbv.stages.evaluation.baselines_key`: the agents of a scene
+    mode) are one task, which needs only their classifier, so it runs beside the agents'
+    training; each of those agents' evaluation then runs the agent alone."""
     tasks = [
         Task("classifier", m, ("classifier objects",) if m == "robot_pre" else ())
         for m in MODEL_TRAIN_SET
@@ -52,8 +68,18 @@ def study_tasks(cfg: ExperimentConfig) -> list[Task]:
         if acfg.agent.init_from in trained:
             needs.append(f"agent {acfg.agent.init_from}")
         tasks.append(Task("agent", name, tuple(needs)))
-    tasks += [Task("evaluation", name, (f"agent {name}",)) for name, _ in names.values()]
-    return tasks
+    shared: dict[str, str] = {}  # baselines key -> the agent whose evaluation runs them
+    evaluations = []
+    for name, acfg in names.values():
+        needs = [f"agent {name}"]
+        if any(p != "agent" for p in acfg.eval.policies):
+            key = baselines_key(evaluation_config(cfg, name)[1])
+            if key not in shared:
+                shared[key] = name
+                tasks.append(Task("baselines", name, (f"classifier {acfg.env.classifier}",)))
+            needs.append(f"baselines {shared[key]}")
+        evaluations.append(Task("evaluation", name, tuple(needs)))
+    return tasks + evaluations
 
 
 def ready_tasks(tasks: list[Task], done: set[str], known: set[str]) -> list[Task]:
@@ -79,8 +105,11 @@ def run_task(cfg: ExperimentConfig, run: Path, task: Task) -> None:
     elif task.kind == "agent":  # arg: the agent's folder name, which agent_config maps to itself
         log(f"[reproduce] agent {task.arg}")
         train_agent(cfg, run, task.arg)
+    elif task.kind == "baselines":
+        log(f"[reproduce] the baselines of {task.arg}'s evaluation")
+        evaluate_baselines(cfg, run, task.arg)
     else:
-        log(f"[reproduce] evaluation of {task.arg} and the baselines")
+        log(f"[reproduce] evaluation of {task.arg}")
         evaluate_agent(cfg, run, task.arg)
 
 

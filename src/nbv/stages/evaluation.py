@@ -63,6 +63,40 @@ def evaluation_starts_config(acfg: ExperimentConfig) -> ExperimentConfig:
     )
 
 
+def evaluation_config(cfg: ExperimentConfig, agent: str) -> tuple[str, ExperimentConfig]:
+    """The agent's folder name and the config its evaluation runs with: the agent's, with the
+    paper's fixed-length episodes (no stopping rule)."""
+    name, acfg = agent_config(cfg, agent)
+    return name, with_overrides(acfg, "env.confidence_threshold=0.0")
+
+
+def baselines_key(acfg: ExperimentConfig) -> str:
+    """What a baseline's episodes depend on in an evaluation config: all of it but the agent's
+    own settings (``agent.*``, the observation it is given, the action mode it commands; the
+    baselines command poses in an env of their own), so the agents of one scene mode share
+    their baselines' episodes, byte for byte."""
+    import json
+
+    from nbv.config import to_dict
+
+    d = to_dict(acfg)
+    for key in ("agent", "reproduce"):
+        d.pop(key, None)
+    d["env"] = {k: v for k, v in d["env"].items() if k not in ("observation", "action_mode")}
+    return json.dumps(d, sort_keys=True, default=str)
+
+
+def evaluate_baselines(cfg: ExperimentConfig, run: Path, agent: str) -> None:
+    """Every baseline of ``eval.policies`` for ``agent``'s evaluation, without the agent: they
+    need only the agent's classifier, so the study runs them beside the agents' training, and
+    :func:`evaluate_agent` (this agent's and every agent's with the same
+    :func:`baselines_key`) then reuses them."""
+    name, acfg = evaluation_config(cfg, agent)
+    t0 = time.perf_counter()
+    _evaluate(cfg, run, agent, [p for p in acfg.eval.policies if p != "agent"])
+    record_time(run, f"baselines_{name}", time.perf_counter() - t0)
+
+
 def evaluate_agent(cfg: ExperimentConfig, run: Path, agent: str) -> EvalSummary:
     """The agent and every policy of ``eval.policies`` (:mod:`nbv.policies.registry`) on the
     same saved start poses (one list per scene mode, so every agent of a mode and its baselines
@@ -70,27 +104,42 @@ def evaluate_agent(cfg: ExperimentConfig, run: Path, agent: str) -> EvalSummary:
     ``eval/<agent>/summary.json``.
 
     A policy's metrics are reused on a rerun only while the files they came from are unchanged
-    (the classifier's and the agent's checkpoint hashes are stored with them).
+    (the classifier's and the agent's checkpoint hashes are stored with them); a baseline's
+    are also taken from another agent's evaluation of the same :func:`baselines_key`.
     """
-    from nbv.agent.validation import validation_starts
-    from nbv.env import NextBestViewEnv
-
-    name, acfg = agent_config(cfg, agent)
-    # the paper's evaluation: fixed-length episodes, no stopping rule
-    acfg = with_overrides(acfg, "env.confidence_threshold=0.0")
+    name, acfg = evaluation_config(cfg, agent)
     layout = RunLayout(run)
     if "agent" in acfg.eval.policies and not layout.agent(name).best.exists():
         raise DataError(
             f"agent {name!r} is not trained in {str(run)!r}: run `nbv agent train --agent {agent} --run {run}` first"
         )
     t0 = time.perf_counter()
+    results, names = _evaluate(cfg, run, agent, list(acfg.eval.policies))
+    _figures(cfg, layout, name, names, results)
+    summary = _summary(cfg, acfg, name, results)
+    summary.to_json(layout.evaluation(name).summary)
+    _log_evaluation(layout, name, summary)
+    record_time(run, f"eval_{name}", time.perf_counter() - t0)
+    return summary
+
+
+def _evaluate(
+    cfg: ExperimentConfig, run: Path, agent: str, policies: list[str]
+) -> tuple[dict[str, dict[str, Any]], tuple[str, ...]]:
+    """``policies`` of ``agent``'s evaluation on its starts: each one's metrics (reused or
+    computed), and the object set's class names."""
+    from nbv.agent.validation import validation_starts
+    from nbv.env import NextBestViewEnv
+
+    name, acfg = evaluation_config(cfg, agent)
+    layout = RunLayout(run)
     env = NextBestViewEnv(acfg, run=run, threads=1)
     # the baselines command absolute poses: with a delta-mode agent they get an env of their
     # own that reads actions as poses (the same scene, classifier and starts)
     base_env = env
     mode = acfg.scene.mode
     try:
-        if acfg.env.action_mode != "absolute" and any(p != "agent" for p in acfg.eval.policies):
+        if acfg.env.action_mode != "absolute" and any(p != "agent" for p in policies):
             base_env = NextBestViewEnv(
                 with_overrides(acfg, "env.action_mode=absolute"), run=run, threads=1
             )
@@ -109,22 +158,18 @@ def evaluate_agent(cfg: ExperimentConfig, run: Path, agent: str) -> EvalSummary:
         starts = validation_starts(
             evaluation_starts_config(acfg), env.n_classes, layout.eval_starts(mode)
         )
-        results = {p: _evaluate_policy(p, ctx, run, agent, env, starts) for p in acfg.eval.policies}
+        results = {p: _evaluate_policy(p, ctx, cfg, run, agent, env, starts) for p in policies}
     finally:
         env.close()
         if base_env is not env:
             base_env.close()
-    _figures(cfg, layout, name, env.scene.object_set.names, results)
-    summary = _summary(cfg, acfg, name, results)
-    summary.to_json(layout.evaluation(name).summary)
-    _log_evaluation(layout, name, summary)
-    record_time(run, f"eval_{name}", time.perf_counter() - t0)
-    return summary
+    return results, env.scene.object_set.names
 
 
 def _evaluate_policy(
     policy_name: str,
     ctx: EvalContext,
+    cfg: ExperimentConfig,
     run: Path,
     agent: str,
     agent_env: Any,
@@ -151,6 +196,10 @@ def _evaluate_policy(
         if done is not None:
             return done
         log(f"[eval {name}/{policy_name}] {why}: evaluating again")
+    if policy_name != "agent":
+        shared = _from_another_agent(policy_name, cfg, run, ctx, inputs)
+        if shared is not None:
+            return shared
     if policy_name == "agent":
         from nbv.agent.backend import load_policy
 
@@ -179,6 +228,44 @@ def _evaluate_policy(
     metrics["steps_sha256"] = file_sha256(files.steps(policy_name))
     atomic_write_json(files.metrics(policy_name), metrics)
     return metrics
+
+
+def _from_another_agent(
+    policy_name: str, cfg: ExperimentConfig, run: Path, ctx: EvalContext, inputs: dict[str, Any]
+) -> dict[str, Any] | None:
+    """A baseline's evaluation taken from another agent's folder of this run whose evaluation
+    config has the same :func:`baselines_key` and whose metrics were computed from the same
+    inputs (checked as a rerun's are): its steps.csv and metrics.json copied, byte for byte
+    (and the fixed tour's tour.json). None when there is none."""
+    from nbv.errors import ConfigError
+    from nbv.io import atomic_write_bytes
+
+    layout = RunLayout(run)
+    mine = baselines_key(ctx.cfg)
+    for files in layout.all_evaluations():
+        other = files.dir.name
+        if other == ctx.agent or not files.metrics(policy_name).exists():
+            continue
+        try:
+            if baselines_key(evaluation_config(cfg, other)[1]) != mine:
+                continue
+        except ConfigError:  # a folder that is no agent's (made by a tool)
+            continue
+        done, _ = _reusable(files, policy_name, inputs)
+        if done is None:
+            continue
+        ours = layout.evaluation(ctx.agent)
+        copies = [files.steps(policy_name), files.metrics(policy_name)]
+        if policy_name == "fixed_tour":
+            copies.append(files.dir / "fixed_tour" / "tour.json")
+        for src in copies:
+            if src.exists():
+                dst = ours.dir / src.relative_to(files.dir)
+                dst.parent.mkdir(parents=True, exist_ok=True)
+                atomic_write_bytes(dst, src.read_bytes())
+        log(f"[eval {ctx.agent}/{policy_name}] the same episodes as {other}'s: taken from it")
+        return done
+    return None
 
 
 def _figures(
