@@ -21,7 +21,7 @@ from nbv.results import (
     TrainingSummary,
     load_policy_metrics,
 )
-from nbv.run import RunLayout
+from nbv.run import EvalFiles, RunLayout
 from nbv.seeding import derived_seed
 from nbv.stages import log, record_time
 from nbv.stages.agents import agent_config
@@ -93,7 +93,7 @@ def evaluate_baselines(cfg: ExperimentConfig, run: Path, agent: str) -> None:
     :func:`baselines_key`) then reuses them."""
     name, acfg = evaluation_config(cfg, agent)
     t0 = time.perf_counter()
-    _evaluate(cfg, run, agent, [p for p in acfg.eval.policies if p != "agent"])
+    _evaluate(cfg, run, agent, name, acfg, [p for p in acfg.eval.policies if p != "agent"])
     record_time(run, f"baselines_{name}", time.perf_counter() - t0)
 
 
@@ -114,7 +114,7 @@ def evaluate_agent(cfg: ExperimentConfig, run: Path, agent: str) -> EvalSummary:
             f"agent {name!r} is not trained in {str(run)!r}: run `nbv agent train --agent {agent} --run {run}` first"
         )
     t0 = time.perf_counter()
-    results, names = _evaluate(cfg, run, agent, list(acfg.eval.policies))
+    results, names = _evaluate(cfg, run, agent, name, acfg, list(acfg.eval.policies))
     _figures(cfg, layout, name, names, results)
     summary = _summary(cfg, acfg, name, results)
     summary.to_json(layout.evaluation(name).summary)
@@ -124,15 +124,21 @@ def evaluate_agent(cfg: ExperimentConfig, run: Path, agent: str) -> EvalSummary:
 
 
 def _evaluate(
-    cfg: ExperimentConfig, run: Path, agent: str, policies: list[str]
+    cfg: ExperimentConfig,
+    run: Path,
+    agent: str,
+    name: str,
+    acfg: ExperimentConfig,
+    policies: list[str],
 ) -> tuple[dict[str, dict[str, Any]], tuple[str, ...]]:
-    """``policies`` of ``agent``'s evaluation on its starts: each one's metrics (reused or
-    computed), and the object set's class names."""
+    """``policies`` of ``agent``'s evaluation (folder ``name``, config ``acfg``:
+    :func:`evaluation_config`) on its starts: each one's metrics (reused or computed), and the
+    object set's class names."""
     from nbv.agent.validation import validation_starts
     from nbv.env import NextBestViewEnv
 
-    name, acfg = evaluation_config(cfg, agent)
     layout = RunLayout(run)
+    sharing = _sharing(cfg, layout, name, acfg)
     env = NextBestViewEnv(acfg, run=run, threads=1)
     # the baselines command absolute poses: with a delta-mode agent they get an env of their
     # own that reads actions as poses (the same scene, classifier and starts)
@@ -158,7 +164,7 @@ def _evaluate(
         starts = validation_starts(
             evaluation_starts_config(acfg), env.n_classes, layout.eval_starts(mode)
         )
-        results = {p: _evaluate_policy(p, ctx, cfg, run, agent, env, starts) for p in policies}
+        results = {p: _evaluate_policy(p, ctx, sharing, run, agent, env, starts) for p in policies}
     finally:
         env.close()
         if base_env is not env:
@@ -169,7 +175,7 @@ def _evaluate(
 def _evaluate_policy(
     policy_name: str,
     ctx: EvalContext,
-    cfg: ExperimentConfig,
+    sharing: list[EvalFiles],
     run: Path,
     agent: str,
     agent_env: Any,
@@ -196,10 +202,6 @@ def _evaluate_policy(
         if done is not None:
             return done
         log(f"[eval {name}/{policy_name}] {why}: evaluating again")
-    if policy_name != "agent":
-        shared = _from_another_agent(policy_name, cfg, run, ctx, inputs)
-        if shared is not None:
-            return shared
     if policy_name == "agent":
         from nbv.agent.backend import load_policy
 
@@ -211,6 +213,9 @@ def _evaluate_policy(
         policy: Any = load_policy(layout.agent(name).best, acfg, agent_env, advice)
         env = agent_env
     else:
+        shared = _from_another_agent(policy_name, sharing, files, inputs)
+        if shared is not None:
+            return shared
         policy, env = cls.build(ctx), ctx.env
     bar = tqdm(
         total=len(starts["object"]), desc=f"eval {name}/{policy_name}", unit="episode", disable=None
@@ -230,31 +235,40 @@ def _evaluate_policy(
     return metrics
 
 
-def _from_another_agent(
-    policy_name: str, cfg: ExperimentConfig, run: Path, ctx: EvalContext, inputs: dict[str, Any]
-) -> dict[str, Any] | None:
-    """A baseline's evaluation taken from another agent's folder of this run whose evaluation
-    config has the same :func:`baselines_key` and whose metrics were computed from the same
-    inputs (checked as a rerun's are): its steps.csv and metrics.json copied, byte for byte
-    (and the fixed tour's tour.json). None when there is none."""
+def _sharing(
+    cfg: ExperimentConfig, layout: RunLayout, name: str, acfg: ExperimentConfig
+) -> list[EvalFiles]:
+    """The other agents' evaluation folders of this run whose evaluation config has the same
+    :func:`baselines_key` as ``acfg``: their baselines are this evaluation's episodes."""
     from nbv.errors import ConfigError
-    from nbv.io import atomic_write_bytes
 
-    layout = RunLayout(run)
-    mine = baselines_key(ctx.cfg)
+    mine, out = baselines_key(acfg), []
     for files in layout.all_evaluations():
-        other = files.dir.name
-        if other == ctx.agent or not files.metrics(policy_name).exists():
+        if files.dir.name == name:
             continue
         try:
-            if baselines_key(evaluation_config(cfg, other)[1]) != mine:
-                continue
+            if baselines_key(evaluation_config(cfg, files.dir.name)[1]) == mine:
+                out.append(files)
         except ConfigError:  # a folder that is no agent's (made by a tool)
+            continue
+    return out
+
+
+def _from_another_agent(
+    policy_name: str, sharing: list[EvalFiles], ours: EvalFiles, inputs: dict[str, Any]
+) -> dict[str, Any] | None:
+    """A baseline's evaluation taken from one of the ``sharing`` folders (:func:`_sharing`)
+    whose metrics were computed from the same inputs (checked as a rerun's are): its steps.csv
+    and metrics.json copied, byte for byte (and the fixed tour's tour.json). None when there is
+    none."""
+    from nbv.io import atomic_write_bytes
+
+    for files in sharing:
+        if not files.metrics(policy_name).exists():
             continue
         done, _ = _reusable(files, policy_name, inputs)
         if done is None:
             continue
-        ours = layout.evaluation(ctx.agent)
         copies = [files.steps(policy_name), files.metrics(policy_name)]
         if policy_name == "fixed_tour":
             copies.append(files.dir / "fixed_tour" / "tour.json")
@@ -263,7 +277,10 @@ def _from_another_agent(
                 dst = ours.dir / src.relative_to(files.dir)
                 dst.parent.mkdir(parents=True, exist_ok=True)
                 atomic_write_bytes(dst, src.read_bytes())
-        log(f"[eval {ctx.agent}/{policy_name}] the same episodes as {other}'s: taken from it")
+        log(
+            f"[eval {ours.dir.name}/{policy_name}] the same episodes as {files.dir.name}'s: "
+            "taken from it"
+        )
         return done
     return None
 
