@@ -9,7 +9,7 @@ choose: it is an upper bound, not a deployable policy.
 from __future__ import annotations
 
 import itertools
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from typing import Any
 
 import numpy as np
@@ -76,12 +76,16 @@ class Baseline(Policy):
         self.no_candidate = True
         return self.env.box.from_pose(self.pose)
 
-    def first_reachable(self, poses: Iterable[np.ndarray]) -> np.ndarray:
+    def first_reachable(
+        self, poses: Iterable[np.ndarray], chosen: Callable[[int], None] | None = None
+    ) -> np.ndarray:
         """The first of ``poses`` (at most ``reach_tries``) the arm's IK check accepts, as an
-        action; none: stay."""
-        for pose in itertools.islice(poses, self.reach_tries):
+        action (``chosen`` is told its index); none: stay."""
+        for i, pose in enumerate(itertools.islice(poses, self.reach_tries)):
             action = self.env.box.from_pose(pose)
             if self.env.check_reachable(action):
+                if chosen is not None:
+                    chosen(i)
                 return action
         return self.stay()
 
@@ -180,12 +184,10 @@ class FixedTour(Baseline):
     def next_action(self) -> np.ndarray:
         ranking = self.ranking[min(self.t, len(self.ranking)) - 1]
         fresh = [r for r in ranking if not any(self.close[r, t] for t in self.taken)]
-        for r in fresh[: self.reach_tries]:
-            action = self.env.box.from_pose(turned(self.start_pose, self.library[r]))
-            if self.env.check_reachable(action):
-                self.taken.add(r)
-                return action
-        return self.stay()
+        return self.first_reachable(
+            (turned(self.start_pose, self.library[r]) for r in fresh),
+            chosen=lambda i: self.taken.add(fresh[i]),
+        )
 
 
 class RandomBlind(Baseline):
