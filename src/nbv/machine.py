@@ -91,21 +91,13 @@ def provenance() -> dict[str, Any]:
     import datetime
 
     commit, dirty = source_commit()
-    cuda = None
-    try:
-        import torch
-
-        cuda = torch.cuda.get_device_name(0) if torch.cuda.is_available() else None
-    except ImportError:  # pragma: no cover (torch is a dependency)
-        pass
-    from nbv import __version__
-
+    info = machine_info(libraries=False)
     return {
-        "nbv": __version__,
+        "nbv": info["nbv"],
         "commit": commit,
         "dirty": dirty,
-        "processor": processor_name(),
-        "cpu_cores": os.cpu_count(),
-        "cuda": cuda,
+        "processor": info["processor"],
+        "cpu_cores": info["cpu_cores"],
+        "cuda": info["cuda"],
         "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
     }
