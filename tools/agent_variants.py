@@ -310,8 +310,7 @@ def validation_by_k(run: Path, agent: str, ks: tuple[int, ...] = VALIDATION_KS) 
     import numpy as np
 
     from nbv.agent.backend import load_policy
-    from nbv.agent.validation import validation_starts
-    from nbv.classifier.metrics import confidence_difference
+    from nbv.agent.validation import run_validation, validation_starts
     from nbv.env import NextBestViewEnv
     from nbv.io import atomic_write_json
     from nbv.run import RunLayout, open_run
@@ -327,26 +326,10 @@ def validation_by_k(run: Path, agent: str, ks: tuple[int, ...] = VALIDATION_KS) 
     try:
         starts = validation_starts(acfg, env.n_classes, layout.validation_starts(acfg.scene.mode))
         model = load_policy(layout.agent(name).best, acfg, env, "retrain it")
-        n = int(starts["object"].max()) + 1
-        per: dict[int, list[list[float]]] = {k: [[] for _ in range(n)] for k in ks}
-        for obj, pose in zip(starts["object"], starts["pose"], strict=True):
-            obs, info = env.reset(options={"object": int(obj), "pose": pose})
-            value = 0.0
-            for t in range(1, max(ks) + 1):
-                action, _ = model.predict(obs, deterministic=True)
-                obs, _, terminated, _, info = env.step(action)
-                value = float(
-                    confidence_difference(info["fused_probabilities"], info["true_class"])
-                )
-                if t in ks:
-                    per[t][int(obj)].append(value)
-                if terminated:  # the episode's decision stays what it was for the later k
-                    for later in (k for k in ks if k > t):
-                        per[later][int(obj)].append(value)
-                    break
+        row = run_validation(model, env, starts, max(ks), fused_after=ks)
     finally:
         env.close()
-    out = {f"k{k}": float(np.mean([np.mean(v) for v in per[k]])) for k in ks}
+    out = {f"k{k}": row[f"fused_cdiff_after_{k}"] for k in ks}
     out["mean_k"] = float(np.mean([out[f"k{k}"] for k in ks]))
     atomic_write_json(cache, out)
     return out

@@ -58,30 +58,43 @@ def validation_starts(cfg: ExperimentConfig, n_classes: int, path: Path) -> dict
 
 
 def run_validation(
-    model: Any, env: Any, starts: dict[str, np.ndarray], steps: int
+    model: Any,
+    env: Any,
+    starts: dict[str, np.ndarray],
+    steps: int,
+    fused_after: tuple[int, ...] = (),
 ) -> dict[str, float]:
     """Paper: for each object, episodes of ``steps`` deterministic actions from the fixed starts;
     the mean confidence difference of the sequence, per object (``cdiff_<k>``) and overall
     (``mean_cdiff``). Also the C_diff of the probabilities fused over the episode after its last
-    step (``fused_cdiff``, ``fused_cdiff_<k>``): what the deployable decision would be told."""
+    step (``fused_cdiff``, ``fused_cdiff_<k>``): what the deployable decision would be told.
+    ``fused_after``: also that C_diff after each of these action counts, over the objects
+    (``fused_cdiff_after_<t>``; an episode that ended before keeps its decision)."""
     from nbv.classifier.metrics import confidence_difference
+
+    def fused_now(info: dict[str, Any]) -> float:
+        return float(confidence_difference(info["fused_probabilities"], info["true_class"]))
 
     n = int(starts["object"].max()) + 1
     per_object: list[list[float]] = [[] for _ in range(n)]
     fused: list[list[float]] = [[] for _ in range(n)]
+    after: dict[int, list[list[float]]] = {t: [[] for _ in range(n)] for t in fused_after}
     for obj, pose in zip(starts["object"], starts["pose"], strict=True):
         obs, info = env.reset(options={"object": int(obj), "pose": pose})
         cdiffs = []
-        for _ in range(steps):
+        for t in range(1, steps + 1):
             action, _ = model.predict(obs, deterministic=True)
             obs, _, terminated, truncated, info = env.step(action)
             cdiffs.append(info["cdiff"])
+            if t in after:
+                after[t][int(obj)].append(fused_now(info))
             if terminated:
                 break
         per_object[int(obj)].append(float(np.mean(cdiffs)))
-        fused[int(obj)].append(
-            float(confidence_difference(info["fused_probabilities"], info["true_class"]))
-        )
+        fused[int(obj)].append(fused_now(info))
+        for t in after:  # the action counts this episode did not reach
+            if len(after[t][int(obj)]) < len(fused[int(obj)]):
+                after[t][int(obj)].append(fused[int(obj)][-1])
     means = [float(np.mean(v)) for v in per_object]
     fused_means = [float(np.mean(v)) for v in fused]
     return {
@@ -89,6 +102,10 @@ def run_validation(
         **{f"cdiff_{k}": v for k, v in enumerate(means)},
         "fused_cdiff": float(np.mean(fused_means)),
         **{f"fused_cdiff_{k}": v for k, v in enumerate(fused_means)},
+        **{
+            f"fused_cdiff_after_{t}": float(np.mean([np.mean(v) for v in by_object]))
+            for t, by_object in after.items()
+        },
     }
 
 
