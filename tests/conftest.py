@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import argparse
+from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -26,6 +29,34 @@ class FakeClassifier:
 @pytest.fixture
 def fake_classifier() -> FakeClassifier:
     return FakeClassifier(3)
+
+
+def tiny_copy(
+    tiny_run: Path,
+    folder: Path,
+    sets: Sequence[str] = (),
+    parts: Sequence[str] = ("images", "classifiers"),
+) -> tuple[Path, Any]:
+    """A new tiny run folder with ``sets`` on top of the preset, holding the tiny run's
+    ``parts`` (its image sets and classifiers): for tests that change only what comes after."""
+    import shutil
+
+    from nbv.run import open_run
+
+    run, cfg = open_run(folder, "tiny", list(sets))
+    for sub in parts:
+        shutil.copytree(tiny_run / sub, run / sub)
+    return run, cfg
+
+
+def parser_leaves(p: argparse.ArgumentParser, path: tuple[str, ...] = ()):  # type: ignore[no-untyped-def]
+    """Every command of ``nbv``'s parser: (its words, its parser)."""
+    subs = [a for a in p._actions if isinstance(a, argparse._SubParsersAction)]
+    if not subs:
+        yield " ".join(path), p
+        return
+    for name, sub in subs[0].choices.items():
+        yield from parser_leaves(sub, (*path, name))
 
 
 @pytest.fixture(scope="session")

@@ -3,24 +3,15 @@ command or flag is one row."""
 
 from __future__ import annotations
 
-import argparse
-
 import pytest
 
-
-def _leaves(p: argparse.ArgumentParser, path: tuple[str, ...] = ()):  # type: ignore[no-untyped-def]
-    subs = [a for a in p._actions if isinstance(a, argparse._SubParsersAction)]
-    if not subs:
-        yield " ".join(path), p
-        return
-    for name, sub in subs[0].choices.items():
-        yield from _leaves(sub, (*path, name))
+from conftest import parser_leaves
 
 
 def test_the_parser_has_the_tables_commands_and_no_other():
     from nbv.cli import COMMANDS, GROUPS, build_parser
 
-    leaves = dict(_leaves(build_parser()))
+    leaves = dict(parser_leaves(build_parser()))
     assert list(leaves) == [c.name for c in COMMANDS]
     assert {c.name.split()[0] for c in COMMANDS if " " in c.name} == set(GROUPS)
     for c in COMMANDS:  # each command's --help starts with its one line
@@ -40,4 +31,4 @@ def test_a_new_flag_is_one_arg_in_its_row(monkeypatch: pytest.MonkeyPatch):
     monkeypatch.setattr(cli, "COMMANDS", tuple(rows))
     args = cli.build_parser().parse_args(["report", "--run", "r", "--toy", "5"])
     assert args.toy == 5 and args.handler is cli.cmd_report
-    assert "a toy flag" in dict(_leaves(cli.build_parser()))["report"].format_help()
+    assert "a toy flag" in dict(parser_leaves(cli.build_parser()))["report"].format_help()

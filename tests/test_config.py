@@ -414,19 +414,10 @@ def test_the_papers_numbers_have_one_owner_and_no_import_circle():
 
 
 def test_every_command_takes_the_same_config_flags():
-    import argparse
-
+    from conftest import parser_leaves
     from nbv.cli import build_parser
 
-    def leaves(p: argparse.ArgumentParser, path: tuple[str, ...] = ()):  # type: ignore[no-untyped-def]
-        subs = [a for a in p._actions if isinstance(a, argparse._SubParsersAction)]
-        if not subs:
-            yield " ".join(path), p
-            return
-        for name, sub in subs[0].choices.items():
-            yield from leaves(sub, (*path, name))
-
-    for name, p in leaves(build_parser()):
+    for name, p in parser_leaves(build_parser()):
         # the schema, the registry, documents of runs (each has its own config): no config
         if name in ("config keys", "config policies", "results"):
             continue

@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from conftest import policy_headline
+from conftest import policy_headline, tiny_copy
 from nbv.classifier.metrics import fuse_probabilities
 from nbv.config import load_config
 from nbv.env import NextBestViewEnv
@@ -354,18 +354,14 @@ def test_a_delta_mode_agent_is_evaluated_beside_the_baselines(tiny_run, tmp_path
     the middle of the evaluation; now they get an env of their own that reads poses, on the
     same start poses as the agent."""
     import csv
-    import shutil
 
     from nbv.cli import main
-    from nbv.run import open_run
 
-    run, _ = open_run(
+    run, _ = tiny_copy(
+        tiny_run,
         tmp_path / "delta",
-        "tiny",
         ["env.action_mode=delta", "eval.policies=[agent, random, sweep]"],
     )
-    for sub in ("images", "classifiers"):
-        shutil.copytree(tiny_run / sub, run / sub)
     assert main(["agent", "train", "--agent", "agent4", "--run", str(run)]) == 0
     assert main(["evaluate", "--agent", "agent4", "--run", str(run)]) == 0
     starts = {}
@@ -381,16 +377,12 @@ def test_agents_of_a_mode_share_their_baselines_episodes(tiny_run, tmp_path, cap
     """The baselines of agent4's evaluation are agent4-deployable's too (the same scene, env
     and starts; only the observation differs): evaluated once, copied byte for byte. An agent
     of another scene mode (agent1, robot mode) evaluates its own."""
-    import shutil
-
-    from nbv.run import RunLayout, open_run
+    from nbv.run import RunLayout
     from nbv.stages.evaluation import baselines_key, evaluate_agent, evaluation_config
 
-    run, cfg = open_run(
-        tmp_path / "run", "tiny", ["eval.policies=[random, sweep]", "eval.episodes_per_object=1"]
+    run, cfg = tiny_copy(
+        tiny_run, tmp_path / "run", ["eval.policies=[random, sweep]", "eval.episodes_per_object=1"]
     )
-    for sub in ("images", "classifiers"):
-        shutil.copytree(tiny_run / sub, run / sub)
     key = {
         a: baselines_key(evaluation_config(cfg, a)[1])
         for a in ("agent4", "agent4-deployable", "agent1")

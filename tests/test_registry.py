@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-import shutil
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from conftest import tiny_copy
 from nbv.errors import ConfigError
 
 
@@ -18,7 +18,7 @@ def test_a_new_baseline_is_one_class_and_is_checked_evaluated_and_reported(
     from nbv.evaluate.report import write_report
     from nbv.policies import POLICIES, Baseline, Cost, Knowledge
     from nbv.results import EvalSummary
-    from nbv.run import RunLayout, open_run
+    from nbv.run import RunLayout
     from nbv.stages.evaluation import evaluate_agent
 
     with pytest.raises(ConfigError, match="eval.policies: invalid value 'toy_stay'"):
@@ -35,13 +35,11 @@ def test_a_new_baseline_is_one_class_and_is_checked_evaluated_and_reported(
 
     try:
         assert POLICIES["toy_stay"] is ToyStay
-        run, cfg = open_run(
+        run, cfg = tiny_copy(
+            tiny_run,
             tmp_path / "run",
-            "tiny",
             ["eval.policies=[random, toy_stay]", "eval.episodes_per_object=1"],
         )
-        for sub in ("images", "classifiers"):
-            shutil.copytree(tiny_run / sub, run / sub)
         summary = evaluate_agent(cfg, run, "agent1")
         assert list(summary.policies) == ["random", "toy_stay"]
         toy = summary.policies["toy_stay"]

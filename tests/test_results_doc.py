@@ -4,16 +4,9 @@ each with what made it."""
 from __future__ import annotations
 
 import json
-import shutil
 from pathlib import Path
 
-
-def _run(tiny_run: Path, folder: Path, sets: list[str]) -> Path:
-    from nbv.run import open_run
-
-    run, _ = open_run(folder, "tiny", sets)
-    shutil.copytree(tiny_run / "images", run / "images")
-    return run
+from conftest import tiny_copy
 
 
 def test_each_stage_records_what_made_it(tmp_path: Path):
@@ -39,9 +32,9 @@ def test_results_document_groups_runs_into_studies_and_says_what_made_them(
     from nbv.cli import main
     from nbv.stages import record_time
 
-    a = _run(tiny_run, tmp_path / "a", [])
-    b = _run(tiny_run, tmp_path / "b", ["seed=1"])
-    c = _run(tiny_run, tmp_path / "c", ["eval.steps=2"])
+    a, _ = tiny_copy(tiny_run, tmp_path / "a", parts=("images",))
+    b, _ = tiny_copy(tiny_run, tmp_path / "b", ["seed=1"], parts=("images",))
+    c, _ = tiny_copy(tiny_run, tmp_path / "c", ["eval.steps=2"], parts=("images",))
     record_time(a, "dataset", 60.0)
     out = tmp_path / "RESULTS.md"
     assert main(["results", "--runs", str(a), str(b), str(c), "--out", str(out)]) == 0
