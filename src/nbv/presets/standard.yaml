@@ -1,7 +1,8 @@
-# The study at a scale whose results mean something, in about an hour on a 2-core machine with
-# `nbv reproduce --jobs 2` (docs/RESULTS.md has its time and numbers), so that three seeds fit
-# in an afternoon. Labelled "standard" in every output: the hand view as in quick, at 64 px;
-# 800 poses per class (paper 2000), a half-width BasicNet for 10 epochs (M_pre 12; paper 200),
+# The study at a scale whose results mean something, in about an hour and a half on a 2-core
+# machine with `nbv reproduce --jobs 2` (docs/RESULTS.md has its time and numbers). Labelled
+# "standard" in every output: the hand view as in quick, at 64 px; 1,600 poses per class (paper
+# 2000; with 800 both classifiers stayed below the paper's numbers, with 1,600 both pass them:
+# docs/CLASSIFIER.md), a half-width BasicNet for 10 epochs (M_pre 12; paper 200),
 # 50k SAC steps per agent (paper 900k), 10 evaluation start poses per object (paper 1000).
 # Unlike the paper, the agents are paid for what a view adds to the fused decision
 # (env.reward: fused_gain; the label in the reward only) and their best model is picked by the
@@ -15,7 +16,7 @@ scene:
     view: hand
     window_m: 0.25
 dataset:
-  poses: 800
+  poses: 1600
   chunk_size: 512
 classifier:
   width: 0.5
