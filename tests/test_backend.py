@@ -100,3 +100,49 @@ def test_updates_stay_one_per_env_step_with_several_envs(tmp_path: Path):
     for n, per_step, expected in ((1, 1, 1), (2, 1, 2), (2, 3, 6)):
         cfg = load_config("tiny", [f"agent.n_envs={n}", f"agent.gradient_steps={per_step}"])
         assert sac_kwargs(cfg, 3, tmp_path)["gradient_steps"] == expected
+
+
+@pytest.mark.parametrize(
+    ("name", "algorithm"),
+    [("sb3", "tqc"), ("sb3", "crossq"), ("sbx", "tqc"), ("sbx", "crossq")],
+)
+def test_tqc_and_crossq_files_load_to_the_same_policy_and_know_their_algorithm(
+    tmp_path: Path, name: str, algorithm: str
+):
+    """agent.algorithm: sb3-contrib's (a zip read by the restricted unpickler) and SBX's (plain
+    arrays) TQC and CrossQ save, are read back as the same policy, and say which algorithm they
+    are; another algorithm's file neither starts nor resumes this one."""
+    pytest.importorskip("sbx" if name == "sbx" else "sb3_contrib")
+    cfg = _cfg(name, **{"agent.algorithm": algorithm})
+    kwargs = {**KWARGS, "policy_kwargs": {"net_arch": list(cfg.agent.net_arch)}}
+    model = backend.make_model(cfg, gym.make("Pendulum-v1"), kwargs)
+    assert backend.model_algorithm(model) == algorithm
+    model.learn(30)
+    path = tmp_path / "best_model.zip"
+    backend.save_model(model, path)
+    assert (backend.file_backend(path), backend.file_algorithm(path, "x")) == (name, algorithm)
+    loaded = backend.load_policy(path, _cfg(name), gym.make("Pendulum-v1"), "retrain it")
+    assert backend.model_algorithm(loaded) == algorithm  # from the file, not the config's sac
+    obs = np.random.default_rng(0).normal(size=(5, 3)).astype(np.float32)
+    a, _ = model.predict(obs, deterministic=True)
+    assert np.array_equal(loaded.predict(obs, deterministic=True)[0], a)
+    sac = _model(name)
+    with pytest.raises(DataError, match=f"agent.algorithm={algorithm}, not sac"):
+        backend.initialise_from(sac, path, "retrain it")
+    with pytest.raises(DataError, match=f"agent.algorithm={algorithm}, not sac"):
+        backend.load_for_training(
+            _cfg(name), path, gym.make("Pendulum-v1"), dict(kwargs), "delete it"
+        )
+
+
+def test_crossq_refuses_target_network_settings_and_a_missing_contrib_is_one_line(monkeypatch):
+    with pytest.raises(
+        ConfigError, match="agent.tau: invalid value 0.01 with agent.algorithm=crossq"
+    ):
+        load_config("tiny", ["agent.algorithm=crossq", "agent.tau=0.01"])
+    with pytest.raises(ConfigError, match="agent.algorithm"):
+        load_config("tiny", ["agent.algorithm=td3"])
+    monkeypatch.setitem(sys.modules, "sb3_contrib", None)
+    with pytest.raises(ConfigError, match=r'pip install -e "\.\[contrib\]"'):
+        backend.algo_class("sb3", False, "tqc")
+    assert backend.algo_class("sb3", False, "sac").__name__ == "SAC"  # needs no sb3-contrib

@@ -107,21 +107,26 @@ def test_killed_classifier_training_resumes_to_identical_weights(reference: Path
 
 
 @pytest.mark.parametrize(
-    ("n_envs", "overlap", "backend"),
+    ("n_envs", "overlap", "backend", "algorithm"),
     [
-        (1, False, "sb3"),
-        pytest.param(1, True, "sb3", id="overlapped"),
-        pytest.param(1, False, "sbx", id="sbx"),
-        pytest.param(1, True, "sbx", id="sbx-overlapped"),
-        pytest.param(2, False, "sb3", marks=pytest.mark.slow, id="2-subprocess-envs"),
+        (1, False, "sb3", "sac"),
+        pytest.param(1, True, "sb3", "sac", id="overlapped"),
+        pytest.param(1, False, "sbx", "sac", id="sbx"),
+        pytest.param(1, True, "sbx", "sac", id="sbx-overlapped"),
+        pytest.param(1, False, "sb3", "tqc", id="tqc"),
+        pytest.param(1, False, "sbx", "crossq", id="sbx-crossq"),
+        pytest.param(1, False, "sb3", "crossq", marks=pytest.mark.slow, id="crossq"),
+        pytest.param(1, False, "sbx", "tqc", marks=pytest.mark.slow, id="sbx-tqc"),
+        pytest.param(2, False, "sb3", "sac", marks=pytest.mark.slow, id="2-subprocess-envs"),
     ],
 )
 def test_killed_agent_training_resumes_bit_identically(
-    reference: Path, tmp_path: Path, n_envs: int, overlap: bool, backend: str
+    reference: Path, tmp_path: Path, n_envs: int, overlap: bool, backend: str, algorithm: str
 ):
     """Killed after a checkpoint and run again, an agent ends where an uninterrupted one does:
     the same validation numbers to the last digit and the same weights (also with
-    ``agent.overlap``, whose deferred update a checkpoint runs first, and with SBX's SAC)."""
+    ``agent.overlap``, whose deferred update a checkpoint runs first, with SBX's SAC, and with
+    TQC and CrossQ, whose batch statistics a checkpoint keeps)."""
     import json
     import shutil
 
@@ -129,6 +134,8 @@ def test_killed_agent_training_resumes_bit_identically(
 
     if backend == "sbx":
         pytest.importorskip("sbx")
+    elif algorithm != "sac":
+        pytest.importorskip("sb3_contrib")
     runs = {}
     for kind in ("whole", "killed"):
         run = runs[kind] = tmp_path / kind
@@ -138,6 +145,7 @@ def test_killed_agent_training_resumes_bit_identically(
         config["agent"]["n_envs"] = n_envs
         config["agent"]["overlap"] = overlap
         config["agent"]["backend"] = backend
+        config["agent"]["algorithm"] = algorithm
         (run / "config.yaml").write_text(yaml.safe_dump(config))
     state = runs["killed"] / "agents" / "agent4" / "checkpoint.json"
     train = ["agent", "train", "--agent", "agent4", "--run"]
@@ -148,6 +156,7 @@ def test_killed_agent_training_resumes_bit_identically(
     whole, killed = (runs[k] / "agents" / "agent4" for k in ("whole", "killed"))
     assert json.loads((killed / "training.json").read_text())["steps"] == 120
     assert json.loads((killed / "training.json").read_text())["backend"] == backend
+    assert json.loads((killed / "training.json").read_text())["algorithm"] == algorithm
     assert json.loads(state.read_text())["num_timesteps"] == 120
     assert (killed / "validation.csv").read_text() == (whole / "validation.csv").read_text()
     a, b = (_agent_weights(d / "best_model.zip") for d in (whole, killed))
@@ -158,14 +167,12 @@ def test_killed_agent_training_resumes_bit_identically(
 
 def _agent_weights(path: Path) -> dict[str, np.ndarray]:
     """An agent file's weights as arrays, of either backend's format."""
-    from nbv.agent.backend import file_backend
+    from nbv.agent.backend import file_algorithm, file_backend, sb3_class
 
     if file_backend(path) == "sbx":
         with np.load(path, allow_pickle=False) as z:
             return {k: z[k] for k in z.files if not k.startswith(("key/", "count/"))}
-    from stable_baselines3 import SAC
-
-    state = SAC.load(path, device="cpu").policy.state_dict()
+    state = sb3_class(file_algorithm(path, "x")).load(path, device="cpu").policy.state_dict()
     return {k: v.numpy() for k, v in state.items()}
 
 

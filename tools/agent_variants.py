@@ -88,6 +88,9 @@ VARIANTS: dict[str, list[str]] = {
     "gain+belief+memory": [*GAIN_BELIEF, "env.view_memory=true"],
     "gain+belief+memory+closest": [*GAIN_BELIEF, "env.view_memory=true", "env.unreachable=closest"],
     "gain+belief+memory+delta": [*GAIN_BELIEF, "env.view_memory=true", "env.action_mode=delta"],
+    # the preset's env with the sample-efficient variants of SAC (agent.algorithm)
+    "tqc": ["agent.algorithm=tqc"],
+    "crossq": ["agent.algorithm=crossq"],
 }
 
 AGENT = "agent5-deployable"

@@ -366,6 +366,14 @@ class AgentConfig:
         'algorithm and settings, its update one compiled call; pip install -e ".[sbx]"; '
         "docs/PERFORMANCE.md)",
     )
+    algorithm: Literal["sac", "tqc", "crossq"] = _f(
+        "sac",
+        "sac = Soft Actor-Critic (the paper's); tqc = Truncated Quantile Critics (SAC with "
+        "distributional critics, the top quantiles dropped); crossq = CrossQ (SAC without target "
+        "networks, batch-normalised critics, an actor update every 3rd step): each with its "
+        "library's own defaults beside these settings (tqc and crossq with agent.backend=sb3 come "
+        'from sb3-contrib: pip install -e ".[contrib]")',
+    )
     init_from: str = _f("", "start from this agent's best weights (agent5: agent4)")
     val_every_steps: int = _f(paper.SAC.val_every_steps, "validation interval (steps)", lo=1)
     val_episodes_per_object: int = _f(
@@ -554,6 +562,7 @@ ADDED_KEYS: dict[str, Any] = {
     "env.reward": None,
     "agent.overlap": None,
     "agent.backend": None,
+    "agent.algorithm": None,
     "agent.select_by": "cdiff",  # before it, every agent was picked by the per-view C_diff
     "classifier.finetune_lr": None,
     "classifier.finetune_lr_step_epochs": None,
@@ -834,6 +843,17 @@ def validate(cfg: ExperimentConfig) -> None:
         raise ConfigError(
             f"agent.device: invalid value {cfg.agent.device!r} (allowed: auto | cpu | cuda)"
         )
+    if cfg.agent.algorithm == "crossq":
+        for key, default in (
+            ("tau", paper.SAC.tau),
+            ("target_update_interval", paper.SAC.target_update_interval),
+        ):
+            if getattr(cfg.agent, key) != default:
+                raise ConfigError(
+                    f"agent.{key}: invalid value {getattr(cfg.agent, key)} with "
+                    f"agent.algorithm=crossq (CrossQ has no target networks; allowed: {default}, "
+                    "which it does not use)"
+                )
     if cfg.agent.backend == "sbx" and cfg.agent.target_update_interval != 1:
         raise ConfigError(
             f"agent.target_update_interval: invalid value {cfg.agent.target_update_interval} "

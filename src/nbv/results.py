@@ -167,6 +167,7 @@ class TrainingSummary(JsonRecord):
     # absent in older training.json files:
     overlap: bool = False  # agent.overlap
     backend: str = "sb3"  # agent.backend
+    algorithm: str = "sac"  # agent.algorithm
     select_by: str = "cdiff"  # what picked best_model.zip (agent.select_by, resolved)
     best_validation_fused_cdiff: float | None = None  # the best model's, and the last row's,
     final_validation_fused_cdiff: float | None = None  # fused decision's C_diff

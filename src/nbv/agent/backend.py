@@ -1,17 +1,20 @@
-"""Which SAC implementation trains an agent (``agent.backend``), and its model files.
+"""Which implementation trains an agent (``agent.backend``) with which algorithm
+(``agent.algorithm``), and its model files.
 
-- ``sb3``: stable-baselines3's SAC (PyTorch), the default. Its zip is SB3's, read without
-  running code from it (:mod:`nbv.agent.safe_zip`).
-- ``sbx``: SBX's SAC (JAX; the same algorithm and hyper-parameters behind SB3's API, the whole
-  update one compiled XLA call; ``pip install -e ".[sbx]"``). SBX's own ``save`` cloudpickles
-  the policy, so nbv saves its state as plain arrays instead: the actor's, critics' (with their
-  targets) and entropy coefficient's parameters and Adam states, the JAX random keys and the
-  step counters, in an ``.npz`` (a zip of ``.npy`` files) under the agent's usual file names
-  (``model.zip``, ``best_model.zip``); loading builds the model from the run's config and reads
-  the arrays with ``allow_pickle=False``, so no code from the file runs.
+- ``sb3``: stable-baselines3's SAC (PyTorch), the default; TQC and CrossQ from sb3-contrib
+  (the same API; ``pip install -e ".[contrib]"``). Its zip is SB3's, read without running code
+  from it (:mod:`nbv.agent.safe_zip`).
+- ``sbx``: SBX's SAC, TQC or CrossQ (JAX; the same algorithms and hyper-parameters behind SB3's
+  API, the whole update one compiled XLA call; ``pip install -e ".[sbx]"``). SBX's own ``save``
+  cloudpickles the policy, so nbv saves its state as plain arrays instead: the actor's,
+  critics' (with their targets and batch statistics) and entropy coefficient's parameters and
+  Adam states, the JAX random keys, the step counters and the algorithm's name, in an ``.npz``
+  (a zip of ``.npy`` files) under the agent's usual file names (``model.zip``,
+  ``best_model.zip``); loading builds the model from the run's config and reads the arrays
+  with ``allow_pickle=False``, so no code from the file runs.
 
-A file's format is read from the file, not from the config: an evaluation loads either.
-docs/PERFORMANCE.md has the speed of each.
+A file's format and algorithm are read from the file, not from the config: an evaluation loads
+either. docs/PERFORMANCE.md has the speed of each.
 """
 
 from __future__ import annotations
@@ -37,28 +40,52 @@ def configure_jax() -> None:
     )
 
 
-def sbx_sac() -> type:
-    """SBX's SAC class; a clear error when SBX is not installed."""
+#: ``agent.algorithm`` -> its class's name in stable-baselines3 / sb3-contrib and in SBX
+ALGORITHMS = {"sac": "SAC", "tqc": "TQC", "crossq": "CrossQ"}
+
+
+def sbx_class(algorithm: str = "sac") -> type:
+    """SBX's class of ``algorithm``; a clear error when SBX is not installed."""
     configure_jax()
     try:
-        from sbx import SAC
+        import sbx
     except ImportError:
         raise ConfigError(
             "agent.backend: invalid value 'sbx' (SBX is not installed: pip install -e \".[sbx]\"; "
             "allowed without it: sb3)"
         ) from None
-    return SAC  # type: ignore[no-any-return]
+    return getattr(sbx, ALGORITHMS[algorithm])  # type: ignore[no-any-return]
 
 
-def algo_class(backend: str, overlap: bool) -> type:
-    """The SAC class of ``backend``, with its updates deferred under ``agent.overlap``."""
+def sb3_class(algorithm: str = "sac") -> type:
+    """stable-baselines3's SAC, or sb3-contrib's TQC / CrossQ; a clear error without it."""
+    if algorithm == "sac":
+        from stable_baselines3 import SAC
+
+        return SAC
+    try:
+        import sb3_contrib
+    except ImportError:
+        raise ConfigError(
+            f"agent.algorithm: invalid value {algorithm!r} with agent.backend=sb3 (sb3-contrib "
+            'is not installed: pip install -e ".[contrib]"; allowed without it: sac)'
+        ) from None
+    return getattr(sb3_contrib, ALGORITHMS[algorithm])  # type: ignore[no-any-return]
+
+
+def algo_class(backend: str, overlap: bool, algorithm: str = "sac") -> type:
+    """The class of ``algorithm`` in ``backend``, with its updates deferred under
+    ``agent.overlap``."""
     from nbv.agent.overlap import overlapped
 
-    if backend == "sbx":
-        sac = sbx_sac()
-    else:
-        from stable_baselines3 import SAC as sac
-    return overlapped(sac) if overlap else sac
+    algo = sbx_class(algorithm) if backend == "sbx" else sb3_class(algorithm)
+    return overlapped(algo) if overlap else algo
+
+
+def model_algorithm(model: Any) -> str:
+    """``sac``, ``tqc`` or ``crossq``: the algorithm of ``model`` (of either backend)."""
+    names = {c.__name__ for c in type(model).__mro__}
+    return next((a for a, n in ALGORITHMS.items() if n in names and a != "sac"), "sac")
 
 
 def is_sbx(model: Any) -> bool:
@@ -95,16 +122,22 @@ def _flat(prefix: str, tree: Any) -> dict[str, np.ndarray]:
     return {f"{prefix}/{k}": np.asarray(v) for k, v in flat.items()}
 
 
+#: the train states of an SBX policy (TQC has two critics' states, SAC and CrossQ one)
+_POLICY_STATES = ("actor", "qf", "qf1", "qf2")
+
+
 def _sbx_states(model: Any) -> dict[str, Any]:
-    return {
-        "actor": model.policy.actor_state,
-        "qf": model.policy.qf_state,
-        "ent_coef": model.ent_coef_state,
+    states = {
+        name: getattr(model.policy, f"{name}_state")
+        for name in _POLICY_STATES
+        if hasattr(model.policy, f"{name}_state")
     }
+    return {**states, "ent_coef": model.ent_coef_state}
 
 
 def _sbx_arrays(model: Any) -> dict[str, np.ndarray]:
     out: dict[str, np.ndarray] = {SBX_FORMAT: np.array(1)}
+    out["algorithm"] = np.array(model_algorithm(model))  # a unicode array, no pickle
     for name, state in _sbx_states(model).items():
         out.update(_flat(name, state))
     out["key/model"] = np.asarray(model.key)
@@ -163,21 +196,55 @@ def _restore(model: Any, data: dict[str, np.ndarray], path: Path, advice: str, f
             f"agent checkpoint {str(path)!r} does not fit this agent ({exc}); {advice}"
         ) from None
     model.actor = model.policy.actor
-    model.qf = model.policy.qf
+    if hasattr(model.policy, "qf"):  # SBX's TQC keeps its critics apart
+        model.qf = model.policy.qf
 
 
 def make_model(cfg: Any, env: Any, kwargs: dict[str, Any]) -> Any:
-    """A new SAC of ``cfg.agent.backend`` on ``env`` with SB3-style ``kwargs``
-    (:func:`nbv.agent.sac.sac_kwargs`)."""
+    """A new model of ``cfg.agent.algorithm`` in ``cfg.agent.backend`` on ``env`` with
+    SB3-style ``kwargs`` (:func:`nbv.agent.sac.sac_kwargs`)."""
     a = cfg.agent
-    algo = algo_class(a.backend, a.overlap)
+    algo = algo_class(a.backend, a.overlap, a.algorithm)
+    kwargs = dict(kwargs)
+    if a.backend == "sbx" or a.algorithm == "crossq":
+        # SBX updates the targets every gradient step; CrossQ has none (config.validate)
+        kwargs.pop("target_update_interval", None)
+    if a.algorithm == "crossq":
+        kwargs.pop("tau", None)
     if a.backend == "sbx":
-        kwargs = dict(kwargs)
-        kwargs.pop("target_update_interval", None)  # always 1 (config.validate)
         policy = dict(kwargs.get("policy_kwargs") or {})
         policy.pop("activation_fn", None)  # SBX's default is ReLU, as the paper's
         kwargs["policy_kwargs"] = policy
     return algo("MlpPolicy", env, **kwargs)
+
+
+def file_algorithm(path: Path, advice: str) -> str:
+    """``sac``, ``tqc`` or ``crossq``: the algorithm that wrote the model file ``path``, read
+    from the file (an SBX file from its ``algorithm`` array, absent before TQC and CrossQ; an SB3
+    zip from its policy class, unpickled by the restricted unpickler)."""
+    if file_backend(path) == "sbx":
+        return _npz_algorithm(_read_npz(path, advice))
+    from nbv.agent.safe_zip import safe_custom_objects
+
+    return _policy_algorithm(safe_custom_objects(path, advice).get("policy_class"))
+
+
+def _npz_algorithm(data: dict[str, np.ndarray]) -> str:
+    return str(data["algorithm"]) if "algorithm" in data else "sac"
+
+
+def _policy_algorithm(policy_class: Any) -> str:
+    # stable_baselines3.sac.policies.SACPolicy, sb3_contrib.tqc.policies.TQCPolicy, ...
+    parts = getattr(policy_class, "__module__", "").split(".")
+    return parts[-2] if len(parts) >= 2 and parts[-2] in ALGORITHMS else "sac"
+
+
+def _check_algorithm(path: Path, written_by: str, wanted: str, advice: str) -> None:
+    if written_by != wanted:
+        raise DataError(
+            f"agent {str(path)!r} was trained with agent.algorithm={written_by}, not {wanted}: "
+            f"an agent continues or starts only from one of its own algorithm; {advice}"
+        )
 
 
 def load_for_training(cfg: Any, path: Path, env: Any, kwargs: dict[str, Any], advice: str) -> Any:
@@ -188,13 +255,14 @@ def load_for_training(cfg: Any, path: Path, env: Any, kwargs: dict[str, Any], ad
             f"agent checkpoint {str(path)!r} was trained with agent.backend={written_by}, not "
             f"{cfg.agent.backend}; {advice}"
         )
+    _check_algorithm(path, file_algorithm(path, advice), cfg.agent.algorithm, advice)
     if cfg.agent.backend == "sbx":
         data = _read_npz(path, advice)
         model = make_model(cfg, env, kwargs)
         _restore(model, data, path, advice, full=True)
         return model
     return _load_sb3(
-        algo_class("sb3", cfg.agent.overlap),
+        algo_class("sb3", cfg.agent.overlap, cfg.agent.algorithm),
         path,
         advice,
         env=env,
@@ -228,6 +296,7 @@ def initialise_from(model: Any, path: Path, advice: str) -> None:
             f"agent {str(path)!r} was trained with agent.backend={written_by}, not "
             f"{backend}: an agent starts only from one of its own backend; {advice}"
         )
+    _check_algorithm(path, file_algorithm(path, advice), model_algorithm(model), advice)
     if backend == "sbx":
         _restore(model, _read_npz(path, advice), path, advice, full=False)
     else:
@@ -235,12 +304,14 @@ def initialise_from(model: Any, path: Path, advice: str) -> None:
 
 
 def load_policy(path: Path, cfg: Any, env: Any, advice: str) -> Any:
-    """An agent's model to act with (``predict``), of whichever backend wrote ``path``."""
+    """An agent's model to act with (``predict``), of whichever backend and algorithm wrote
+    ``path``."""
     if file_backend(path) == "sbx":
         import dataclasses
 
         data = _read_npz(path, advice)
-        agent = dataclasses.replace(cfg.agent, backend="sbx", overlap=False)
+        algorithm = _npz_algorithm(data)
+        agent = dataclasses.replace(cfg.agent, backend="sbx", overlap=False, algorithm=algorithm)
         small = dataclasses.replace(cfg, agent=agent)
         model = make_model(
             small,
@@ -255,6 +326,5 @@ def load_policy(path: Path, cfg: Any, env: Any, advice: str) -> Any:
         )
         _restore(model, data, path, advice, full=True)
         return model
-    from stable_baselines3 import SAC
-
-    return _load_sb3(SAC, path, advice, device=cfg.agent.device)
+    algo = sb3_class(file_algorithm(path, advice))
+    return _load_sb3(algo, path, advice, device=cfg.agent.device)

@@ -74,6 +74,7 @@ def hparams(cfg: ExperimentConfig) -> dict[str, Any]:
         "n_envs": a.n_envs,
         "overlap": a.overlap,
         "backend": a.backend,
+        "algorithm": a.algorithm,
         "init_from": a.init_from or "-",
     }
 
@@ -85,7 +86,7 @@ def train(
     import torch
     from stable_baselines3.common.callbacks import CallbackList
 
-    from nbv.agent.backend import sbx_sac
+    from nbv.agent.backend import algo_class
     from nbv.agent.callbacks import Checkpoints, HParams, ProgressBar, Validation
     from nbv.env import NextBestViewEnv
 
@@ -97,8 +98,8 @@ def train(
         log(f"[{name}] already trained ({finished.steps} steps)")
         return finished
     state = read_checkpoint(files.dir)  # checked before any env or file is made
-    if cfg.agent.backend == "sbx":
-        sbx_sac()  # installed, or a one-line error before anything is written
+    # the algorithm's library installed, or a one-line error before anything is written
+    algo_class(cfg.agent.backend, False, cfg.agent.algorithm)
     files.dir.mkdir(parents=True, exist_ok=True)  # after the checks: a refused call writes nothing
     save_config(cfg, files.config)
     a = cfg.agent
@@ -169,6 +170,7 @@ def train(
         vec_env=vec_env_kind(cfg) if a.n_envs > 1 or a.overlap else "single",
         overlap=a.overlap,
         backend=a.backend,
+        algorithm=a.algorithm,
         validation_sha256=file_sha256(files.validation),
     )
     summary.to_json(files.training)

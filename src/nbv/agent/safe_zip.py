@@ -40,6 +40,8 @@ ALLOWED = frozenset(
         ("numpy.core.numeric", "_frombuffer"),
         ("numpy._core.multiarray", "_reconstruct"),
         ("numpy.core.multiarray", "_reconstruct"),
+        ("numpy._core.multiarray", "scalar"),  # TQC's target entropy is a numpy float32
+        ("numpy.core.multiarray", "scalar"),
         ("numpy.random._pcg64", "PCG64"),
         ("numpy.random._pickle", "__bit_generator_ctor"),
         ("numpy.random._pickle", "__generator_ctor"),
@@ -51,13 +53,15 @@ ALLOWED = frozenset(
         ("stable_baselines3.common.utils", "ConstantSchedule"),
         ("stable_baselines3.common.utils", "FloatSchedule"),
         ("stable_baselines3.sac.policies", "SACPolicy"),
+        ("sb3_contrib.tqc.policies", "TQCPolicy"),  # agent.algorithm: tqc, crossq
+        ("sb3_contrib.crossq.policies", "CrossQPolicy"),
         ("torch.nn.modules.activation", "ReLU"),
     }
 )
 
 
-#: the entries of an SB3 SAC zip, and the top-level keys of its ``data`` (what ``SAC.save``
-#: writes for nbv's agents): anything else is refused, since SB3's ``load`` puts every key of
+#: the entries of an SB3 SAC / TQC / CrossQ zip, and the top-level keys of its ``data`` (what
+#: ``save`` writes for nbv's agents): anything else is refused, since SB3's ``load`` puts every key of
 #: ``data`` on the model (an ``env`` key would be built with ``gym.make``, which imports the
 #: module an id names) and follows every name of ``pytorch_variables.pth`` as an attribute path
 ENTRIES = frozenset(
@@ -86,6 +90,7 @@ PICKLED_KEYS = frozenset(
         "replay_buffer_class",
         "train_freq",
         "lr_schedule",
+        "target_entropy",  # a float (SAC, CrossQ) or a pickled numpy float32 (TQC)
     }
 )
 PLAIN_KEYS = frozenset(
@@ -116,9 +121,10 @@ PLAIN_KEYS = frozenset(
         "replay_buffer_kwargs",
         "n_steps",
         "use_sde_at_warmup",
-        "target_entropy",
         "ent_coef",
         "target_update_interval",
+        "top_quantiles_to_drop_per_net",  # TQC
+        "policy_delay",  # CrossQ
         "batch_norm_stats",
         "batch_norm_stats_target",
     }
