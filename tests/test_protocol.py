@@ -363,6 +363,12 @@ def test_the_headline_compares_the_agent_with_the_strongest_label_free_baseline(
         "agent5-deployable beats fixed_tour, the strongest label-free baseline, after k = 1, 2, "
         "3 actions."
     )
+    # at a reduced preset, a run that does not show the agent ahead at every k points to the
+    # standard preset in one sentence; one that does, or a standard run, does not
+    pointer = "the standard preset (`nbv sweep --config standard`) is where"
+    assert pointer in headline([behind], "quick")[4]
+    assert not any(pointer in line for line in headline([ahead], "quick"))
+    assert not any(pointer in line for line in headline([behind], "standard"))
 
 
 def test_an_evaluation_of_the_blind_protocol_is_read_with_the_blind_names(tmp_path):

@@ -380,7 +380,7 @@ def build_markdown(run: Path, seeds: list[Path] | None = None) -> str:
     # text that comes from file or folder names is escaped: the HTML page must not run it
     out = [f"# nbv report: {name} ({html.escape(str(run))})", ""]
     out += [
-        f"Preset `{name}`. Numbers from a reduced preset (quick, tiny) are not the paper's scale; the paper's "
+        f"Preset `{name}`. Numbers from a reduced preset ({', '.join(REDUCED_PRESETS)}) are not the paper's scale; the paper's "
         "numbers are in brackets or in their own column. Which observation each agent used, and whether a "
         "number needs the true label, is stated with it.",
         "",
@@ -389,7 +389,7 @@ def build_markdown(run: Path, seeds: list[Path] | None = None) -> str:
         EvalSummary.load(e.summary) for e in layout.all_evaluations() if e.summary.exists()
     ]
     if summaries:  # the comparison that matters comes first; the paper's tables follow
-        out += headline(summaries)
+        out += headline(summaries, str(preset) if preset else None)
     out += ["## 1. Classifiers (paper Table I)", ""]
     if layout.accuracy_json.exists():
         out += classifier_table(run)
@@ -534,13 +534,20 @@ def _verdict(
     )
 
 
-def headline(summaries: list[EvalSummary]) -> list[str]:
+#: the presets too small for the comparison to mean much (the report says so)
+REDUCED_PRESETS = ("quick", "tiny")
+
+
+def headline(summaries: list[EvalSummary], preset: str | None = None) -> list[str]:
     """The comparison that matters: each deployable agent against the strongest label-free
     baseline of its evaluation (highest fused accuracy after all actions), paired after k = 1,
     2, 3 and all actions, in one sentence and a table; then every label-free policy (and the
-    look-ahead greedy, named as using the simulator) after all actions."""
+    look-ahead greedy, named as using the simulator) after all actions. At a reduced
+    ``preset`` where an agent does not beat it at every k, one more sentence points to the
+    standard preset."""
     out: list[str] = []
     rows = []
+    beaten_everywhere = True
     for s in summaries:
         if s.observation != "deployable" or "agent" not in s.policies:
             continue
@@ -551,7 +558,9 @@ def headline(summaries: list[EvalSummary]) -> list[str]:
         by_k = s.agent_minus_policy_fused_by_k.get(best, [])
         ks = [k for k in HEADLINE_KS if k < s.steps] + [s.steps]
         diffs = [(k, by_k[k]) for k in ks if k < len(by_k)]
-        out += [_verdict(s.agent, best, diffs), ""] if diffs else []
+        if diffs:
+            out += [_verdict(s.agent, best, diffs), ""]
+            beaten_everywhere &= all(d["ci95"][0] > 0 for _, d in diffs)
         for k in ks:
             rows.append(
                 f"| {s.mode} | {s.agent} | {best} | {k} | "
@@ -562,6 +571,13 @@ def headline(summaries: list[EvalSummary]) -> list[str]:
         return [
             "No deployable agent evaluated yet (e.g. `nbv evaluate --agent agent5-deployable`): "
             "the headline compares those with the strongest label-free baseline.",
+            "",
+        ]
+    if preset in REDUCED_PRESETS and not beaten_everywhere:
+        out += [
+            f"At the {preset} preset's scale (few SAC steps, weaker classifiers) this run does "
+            "not show a learned policy beating looking around; the standard preset (`nbv sweep "
+            "--config standard`) is where that is measured over seeds: docs/RESULTS.md.",
             "",
         ]
     lines = [
