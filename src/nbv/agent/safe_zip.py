@@ -61,8 +61,8 @@ ALLOWED = frozenset(
 
 
 #: the entries of an SB3 SAC / TQC / CrossQ zip, and the top-level keys of its ``data`` (what
-#: ``save`` writes for nbv's agents): anything else is refused, since SB3's ``load`` puts every key of
-#: ``data`` on the model (an ``env`` key would be built with ``gym.make``, which imports the
+#: ``save`` writes for nbv's agents): anything else is refused, since SB3's ``load`` puts every
+#: key of ``data`` on the model (an ``env`` key would be built with ``gym.make``, which imports the
 #: module an id names) and follows every name of ``pytorch_variables.pth`` as an attribute path
 ENTRIES = frozenset(
     {
