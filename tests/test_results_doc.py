@@ -43,7 +43,7 @@ def test_results_document_groups_runs_into_studies_and_says_what_made_them(
     sections = text.split("\n## ")[1:]
     assert [s.splitlines()[0] for s in sections] == [
         "The tiny preset, seeds 0, 1",
-        "The tiny preset, seeds 0",
+        "The tiny preset as it was (eval.steps: run has 2, the preset now 3), seed 0",
     ]
     rows = {line.split(" | ")[1]: line for line in text.splitlines() if line.startswith("| 0 | `")}
     assert "| yes |" in rows[f"`{a}`"]  # the preset as it is now

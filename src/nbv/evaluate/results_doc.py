@@ -39,14 +39,20 @@ def studies(runs: list[Path]) -> list[list[tuple[Path, ExperimentConfig]]]:
     return list(groups.values())
 
 
-def _as_now(cfg: ExperimentConfig) -> str:
-    """Whether ``cfg`` is its preset as the code has it now (with its seed)."""
+def _unlike_now(cfg: ExperimentConfig) -> str | None:
+    """How ``cfg`` differs from its preset as the code has it now (with its seed): None if not."""
     try:
         now = load_config(cfg.name, [f"seed={cfg.seed}"])
     except ConfigError:
         return f"no preset {cfg.name!r} now"
     diff = first_difference(to_dict(cfg), to_dict(now))
-    return "yes" if diff is None else f"no ({diff.replace(', given ', ', the preset now ')})"
+    return None if diff is None else diff.replace(", given ", ", the preset now ")
+
+
+def _as_now(cfg: ExperimentConfig) -> str:
+    """Whether ``cfg`` is its preset as the code has it now (with its seed)."""
+    diff = _unlike_now(cfg)
+    return "yes" if diff is None else f"no ({diff})"
 
 
 def _made_by(run: Path) -> tuple[str, str, str]:
@@ -136,9 +142,11 @@ def study_section(group: list[tuple[Path, ExperimentConfig]]) -> list[str]:
     from nbv.evaluate.report import seed_table
 
     cfg = group[0][1]
-    seeds = ", ".join(str(c.seed) for _, c in group)
+    seeds = ("seeds " if len(group) > 1 else "seed ") + ", ".join(str(c.seed) for _, c in group)
+    unlike = _unlike_now(cfg)  # a study is one config but its seed: the first run says it
+    study = f"The {cfg.name} preset" + (f" as it was ({unlike})" if unlike else "")
     lines = [
-        f"## The {cfg.name} preset, seeds {seeds}",
+        f"## {study}, {seeds}",
         "",
         "| seed | run folder | the preset as it is now | made by nbv at commit | machine | date |",
         "|---|---|---|---|---|---|",
