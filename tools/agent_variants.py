@@ -144,11 +144,11 @@ def run_variant(
         "final_validation": training.final_validation_mean_cdiff,
         "policies": {
             p: {
-                "fused": h["accuracy_fused"],
-                "ci95": h["accuracy_fused_ci95"],
-                "most_confident": h["accuracy_most_confident"],
-                "new_views": h["new_views_per_episode"],
-                "refused": h["refused_actions"],
+                "fused": h.accuracy_fused,
+                "ci95": h.accuracy_fused_ci95,
+                "most_confident": h.accuracy_most_confident,
+                "new_views": h.new_views_per_episode,
+                "refused": h.refused_actions,
             }
             for p, h in summary.policies.items()
         },
