@@ -794,6 +794,12 @@ def test_a_damaged_accuracy_json_is_named_and_rebuilt(tiny_run: Path, tmp_path: 
     assert main(["classifier", "evaluate", "--run", str(run)]) == 0
     accuracy = run / "classifiers" / "accuracy.json"
     good = json.loads(accuracy.read_text())
+    # evaluated again with the same checkpoints (a resumed study): not redone, no time added
+    stamp, timings = accuracy.stat().st_mtime_ns, (run / "timings.json").read_text()
+    capsys.readouterr()
+    assert main(["classifier", "evaluate", "--run", str(run)]) == 0
+    assert "already evaluated" in capsys.readouterr().out
+    assert accuracy.stat().st_mtime_ns == stamp and (run / "timings.json").read_text() == timings
     trained = {p.parent.name for p in (run / "classifiers").glob("*/best.pt")}
     assert set(good["checkpoint_sha256"]) == trained and "objects" in trained
     for damage in (

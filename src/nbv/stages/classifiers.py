@@ -71,15 +71,20 @@ def evaluate_classifiers(cfg: ExperimentConfig, run: Path) -> ClassifierAccuracy
     from nbv.evaluate import plots
 
     t0 = time.perf_counter()
-    sets = {s: load_image_set(run, s, cfg) for s in ("objects", "robot") if s in cfg.dataset.sets}
     layout = RunLayout(run)
+    hashes = {
+        model: file_sha256(layout.classifier(model).best)
+        for model in MODEL_TRAIN_SET
+        if layout.classifier(model).best.exists()
+    }
+    done = _evaluated(layout, hashes)
+    if done is not None:  # a resumed study: nothing to redo (no time is recorded)
+        log(f"[classifiers] already evaluated ({', '.join(hashes)}): {layout.accuracy_json}")
+        return done
+    sets = {s: load_image_set(run, s, cfg) for s in ("objects", "robot") if s in cfg.dataset.sets}
     models: dict[str, dict[str, dict[str, Any]]] = {}
-    hashes: dict[str, str] = {}
-    for model in MODEL_TRAIN_SET:
+    for model in hashes:
         ckpt = layout.classifier(model).best
-        if not ckpt.exists():
-            continue
-        hashes[model] = file_sha256(ckpt)
         predictor = Predictor.from_checkpoint(ckpt, device=cfg.classifier.device, inference="fp32")
         entry: dict[str, Any] = {}
         for set_name, data in sets.items():
@@ -138,3 +143,17 @@ def evaluate_classifiers(cfg: ExperimentConfig, run: Path) -> ClassifierAccuracy
     atomic_write_text(layout.accuracy_md, results.markdown())
     record_time(run, "classifier_evaluate", time.perf_counter() - t0)
     return results
+
+
+def _evaluated(layout: RunLayout, hashes: dict[str, str]) -> ClassifierAccuracy | None:
+    """The stored evaluation if it is of exactly these checkpoints (by SHA-256) and readable;
+    else None (none yet, damaged, made before the hashes were recorded, or of other weights)."""
+    if not hashes or not (layout.accuracy_json.exists() and layout.accuracy_md.exists()):
+        return None
+    try:
+        stored = ClassifierAccuracy.load(layout.accuracy_json)
+    except DataError:
+        return None
+    return (
+        stored if stored.checkpoint_sha256 == hashes and set(stored.models) == set(hashes) else None
+    )
