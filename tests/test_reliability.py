@@ -791,8 +791,9 @@ def test_a_damaged_accuracy_json_is_named_and_rebuilt(tiny_run: Path, tmp_path: 
     one is one line naming it and the command that rebuilds it, which works when run; numbers
     of a checkpoint that changed since are marked."""
     run = _copy_run(tiny_run, tmp_path)
-    assert main(["classifier", "evaluate", "--run", str(run)]) == 0
     accuracy = run / "classifiers" / "accuracy.json"
+    accuracy.unlink(missing_ok=True)  # the tiny run's own evaluation, copied with the models
+    assert main(["classifier", "evaluate", "--run", str(run)]) == 0
     good = json.loads(accuracy.read_text())
     # evaluated again with the same checkpoints (a resumed study): not redone, no time added
     stamp, timings = accuracy.stat().st_mtime_ns, (run / "timings.json").read_text()
