@@ -255,16 +255,17 @@ def load_for_training(cfg: Any, path: Path, env: Any, kwargs: dict[str, Any], ad
             f"agent checkpoint {str(path)!r} was trained with agent.backend={written_by}, not "
             f"{cfg.agent.backend}; {advice}"
         )
-    _check_algorithm(path, file_algorithm(path, advice), cfg.agent.algorithm, advice)
     if cfg.agent.backend == "sbx":
         data = _read_npz(path, advice)
+        _check_algorithm(path, _npz_algorithm(data), cfg.agent.algorithm, advice)
         model = make_model(cfg, env, kwargs)
         _restore(model, data, path, advice, full=True)
         return model
     return _load_sb3(
-        algo_class("sb3", cfg.agent.overlap, cfg.agent.algorithm),
         path,
         advice,
+        cfg.agent.algorithm,
+        cfg.agent.overlap,
         env=env,
         device=cfg.agent.device,
         tensorboard_log=kwargs.get("tensorboard_log"),
@@ -272,13 +273,20 @@ def load_for_training(cfg: Any, path: Path, env: Any, kwargs: dict[str, Any], ad
     )
 
 
-def _load_sb3(algo: Any, path: Path, advice: str, **kwargs: Any) -> Any:
-    """``algo.load(path, **kwargs)`` of an SB3 zip, no code from the file run
+def _load_sb3(
+    path: Path, advice: str, algorithm: str | None, overlap: bool = False, **kwargs: Any
+) -> Any:
+    """``load(path, **kwargs)`` of an SB3 zip by the class of the algorithm that wrote it (which
+    must be ``algorithm`` unless None), no code from the file run
     (:func:`~nbv.agent.safe_zip.safe_custom_objects`); a failure is one line ending in
     ``advice``."""
     from nbv.agent.safe_zip import safe_custom_objects
 
     custom = safe_custom_objects(path, advice)
+    written_by = _policy_algorithm(custom.get("policy_class"))
+    if algorithm is not None:
+        _check_algorithm(path, written_by, algorithm, advice)
+    algo: Any = algo_class("sb3", overlap, written_by)
     try:
         return algo.load(path, custom_objects=custom, **kwargs)
     except Exception as exc:
@@ -296,10 +304,12 @@ def initialise_from(model: Any, path: Path, advice: str) -> None:
             f"agent {str(path)!r} was trained with agent.backend={written_by}, not "
             f"{backend}: an agent starts only from one of its own backend; {advice}"
         )
-    _check_algorithm(path, file_algorithm(path, advice), model_algorithm(model), advice)
     if backend == "sbx":
-        _restore(model, _read_npz(path, advice), path, advice, full=False)
+        data = _read_npz(path, advice)
+        _check_algorithm(path, _npz_algorithm(data), model_algorithm(model), advice)
+        _restore(model, data, path, advice, full=False)
     else:
+        _check_algorithm(path, file_algorithm(path, advice), model_algorithm(model), advice)
         model.set_parameters(str(path), exact_match=True, device=model.device)
 
 
@@ -326,5 +336,4 @@ def load_policy(path: Path, cfg: Any, env: Any, advice: str) -> Any:
         )
         _restore(model, data, path, advice, full=True)
         return model
-    algo = sb3_class(file_algorithm(path, advice))
-    return _load_sb3(algo, path, advice, device=cfg.agent.device)
+    return _load_sb3(path, advice, None, device=cfg.agent.device)
