@@ -288,6 +288,8 @@ def test_seed_table_gives_each_seeds_paired_difference_and_a_t_interval(tmp_path
     one = seed_table(runs[:1])
     assert "| a5 | random | 1 | 50.0 | 50.0 | 60.0 |" in one
     assert "| a5 | random | 1 | +10.0 | +20.0 | +20.0 |" in one
+    assert any("from one run (one seed: no interval over seeds)" in line for line in one)
+    assert any("over 3 runs (seeds): mean [95 % t-interval" in line for line in lines)
     # no most-confident curves, refusals or new views in these metrics: no such tables
     assert not any("most confident" in line or "Refused" in line for line in lines)
 

@@ -348,10 +348,10 @@ def test_study_tasks_run_each_stage_after_what_it_reads():
         "classifier objects",
         "classifier robot",
         "classifier robot_pre",
-        "classifier_evaluation",
-        *(f"agent {a}" for a in agents),
         "baselines agent4",  # one per scene mode: its agents share their baselines' episodes
         "baselines agent5",
+        "classifier_evaluation",
+        *(f"agent {a}" for a in agents),
         *(f"evaluation {a}" for a in agents),
     ]
     needs = {t.name: set(t.needs) for t in tasks}

@@ -49,37 +49,41 @@ class Task:
 
 
 def study_tasks(cfg: ExperimentConfig) -> list[Task]:
-    """The study after the image sets, in the order one job runs it: the three classifiers, their
-    evaluation, the agents, the baselines, then each agent's evaluation. ``needs`` is what
-    each stage reads: a classifier (M_pre starts from M(S_objects)), an agent (agent5 starts
-    from agent4), so stages without a path between them may run at once. The baselines of the
-    agents that share them (:func:`nbv.stages.evaluation.baselines_key`: the agents of a scene
-    mode) are one task, which needs only their classifier, so it runs beside the agents'
-    training; each of those agents' evaluation then runs the agent alone."""
-    tasks = [
+    """The study after the image sets, in the order one job runs it: the three classifiers, the
+    baselines, the classifiers' evaluation, the agents, then each agent's evaluation. ``needs``
+    is what each stage reads: a classifier (M_pre starts from M(S_objects)), an agent (agent5
+    starts from agent4), so stages without a path between them may run at once. The baselines
+    of the agents that share them (:func:`nbv.stages.evaluation.baselines_key`: the agents of a
+    scene mode) are one task, which needs only their classifier, so it runs beside the agents'
+    training; each of those agents' evaluation then runs the agent alone.
+
+    With several jobs the order is the priority among ready tasks: the baselines before the
+    agents and the classifiers' evaluation (which nothing but the report reads) before the agents
+    kept the two cores busiest in a replay of the quick and standard studies' stage times
+    (docs/PERFORMANCE.md)."""
+    classifiers = [
         Task("classifier", m, ("classifier objects",) if m == "robot_pre" else ())
         for m in MODEL_TRAIN_SET
     ]
-    tasks.append(Task("classifier_evaluation", "", tuple(t.name for t in tasks)))
+    evaluation = Task("classifier_evaluation", "", tuple(t.name for t in classifiers))
     names = {agent: agent_config(cfg, agent) for agent in cfg.reproduce.agents}
     trained = {name for name, _ in names.values()}
+    agents, baselines, evaluations = [], [], []
+    shared: dict[str, str] = {}  # baselines key -> the agent whose evaluation runs them
     for name, acfg in names.values():
         needs = [f"classifier {acfg.env.classifier}"]
         if acfg.agent.init_from in trained:
             needs.append(f"agent {acfg.agent.init_from}")
-        tasks.append(Task("agent", name, tuple(needs)))
-    shared: dict[str, str] = {}  # baselines key -> the agent whose evaluation runs them
-    evaluations = []
-    for name, acfg in names.values():
+        agents.append(Task("agent", name, tuple(needs)))
         needs = [f"agent {name}"]
         if any(p != "agent" for p in acfg.eval.policies):
             key = baselines_key(evaluation_config(cfg, name)[1])
             if key not in shared:
                 shared[key] = name
-                tasks.append(Task("baselines", name, (f"classifier {acfg.env.classifier}",)))
+                baselines.append(Task("baselines", name, (f"classifier {acfg.env.classifier}",)))
             needs.append(f"baselines {shared[key]}")
         evaluations.append(Task("evaluation", name, tuple(needs)))
-    return tasks + evaluations
+    return classifiers + baselines + [evaluation] + agents + evaluations
 
 
 def ready_tasks(tasks: list[Task], done: set[str], known: set[str]) -> list[Task]:

@@ -220,7 +220,11 @@ def seed_table(runs: list[Path]) -> list[str]:
     ks = _ks([c for by_policy in acc.values() for cs in by_policy.values() for c in cs])
     head = " | ".join(f"k = {k}" for k in ks)
     rule = "|".join("---" for _ in ks)
-    over = f"over {len(runs)} runs (seeds): mean [95 % t-interval over the runs]"
+    over = (
+        f"over {len(runs)} runs (seeds): mean [95 % t-interval over the runs]"
+        if len(runs) > 1
+        else "from one run (one seed: no interval over seeds)"
+    )
     lines = [
         f"Accuracy % after k actions, fused probabilities (label-free), {over}.",
         "",

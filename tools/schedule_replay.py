@@ -1,0 +1,84 @@
+"""Dev tool: replay finished studies' stage times through ``nbv reproduce --jobs``'s scheduler.
+
+  .venv/bin/python tools/schedule_replay.py runs/quick-sweep/seed-0 runs/standard-sweep/seed-0
+
+For each run folder: its stages' seconds (``timings.json``) replayed through the rule
+:func:`nbv.study.run_tasks` follows (a free job takes the first ready task in
+:func:`nbv.study.study_tasks`' order), for the order of today's code and for every order of the
+stage kinds after the classifiers, so an order is chosen on measured stage times rather than
+guessed. The image sets come first in every order (every stage reads them). Prints JSON:
+per run, the seconds of work over ``jobs`` (the bound), today's order's replayed wall time,
+and the best orders'.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "src"))
+
+KINDS = ("baselines", "classifier_evaluation", "agent", "evaluation")
+
+
+def stage_key(task) -> str:  # the name record_time gives a task's seconds in timings.json
+    if task.kind == "classifier_evaluation":
+        return "classifier_evaluate"
+    return f"{'eval' if task.kind == 'evaluation' else task.kind}_{task.arg}"
+
+
+def replay(tasks, seconds: dict[str, float], jobs: int) -> float:
+    from nbv.study import ready_tasks
+
+    known = {t.name for t in tasks}
+    pending, done, running, now = list(tasks), set(), [], 0.0
+    while pending or running:
+        for task in ready_tasks(pending, done, known):
+            if len(running) >= jobs:
+                break
+            pending.remove(task)
+            running.append((now + seconds.get(stage_key(task), 0.0), task.name))
+        running.sort()
+        now, name = running.pop(0)
+        done.add(name)
+    return now
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("runs", nargs="+", type=Path)
+    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--best", type=int, default=3, help="how many of the best orders to print")
+    args = ap.parse_args()
+    from nbv.config import load_config
+    from nbv.study import study_tasks
+
+    out = {}
+    for run in args.runs:
+        seconds = json.loads((run / "timings.json").read_text())
+        tasks = study_tasks(load_config(run / "config.yaml"))
+        first = seconds.get("dataset", 0.0)
+        orders = []
+        for perm in itertools.permutations(KINDS):
+            rank = {k: i for i, k in enumerate(("classifier", *perm))}
+            ordered = sorted(tasks, key=lambda t: rank[t.kind])  # stable: keeps each kind's order
+            orders.append((round(first + replay(ordered, seconds, args.jobs), 1), list(perm)))
+        orders.sort()
+        out[str(run)] = {
+            "work_over_jobs_s": round(sum(seconds.values()) / args.jobs, 1),
+            "this_code_s": round(first + replay(tasks, seconds, args.jobs), 1),
+            "best_orders": [{"s": s, "after_classifiers": p} for s, p in orders[: args.best]],
+        }
+        wall = run / "wall_time.json"
+        if wall.exists():
+            out[str(run)]["recorded_wall_s"] = json.loads(wall.read_text())
+    print(json.dumps(out, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
