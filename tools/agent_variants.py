@@ -88,6 +88,10 @@ VARIANTS: dict[str, list[str]] = {
     "gain+belief+memory": [*GAIN_BELIEF, "env.view_memory=true"],
     "gain+belief+memory+closest": [*GAIN_BELIEF, "env.view_memory=true", "env.unreachable=closest"],
     "gain+belief+memory+delta": [*GAIN_BELIEF, "env.view_memory=true", "env.action_mode=delta"],
+    # the preset's env commanding only reachable poses: an unreachable one is replaced by the
+    # IK's closest reachable pose (the standard preset's search; at the quick preset the rule
+    # was tried on top of the quick search's env, gain+belief+memory+closest)
+    "preset+closest": ["env.unreachable=closest"],
     # the preset's env with the sample-efficient variants of SAC (agent.algorithm)
     "tqc": ["agent.algorithm=tqc"],
     "crossq": ["agent.algorithm=crossq"],
