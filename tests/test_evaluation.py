@@ -351,6 +351,27 @@ def test_the_seed_table_names_the_strongest_label_free_baseline_over_the_runs(tm
     assert rows == ["| a5 | fixed_tour | 3 | +10.0, +20.0, +5.0: +11.7 [-7.3, +30.6] |"]
 
 
+def test_the_seed_table_gives_the_agent_minus_the_strongest_baseline_at_each_k(tmp_path):
+    from scipy import stats
+
+    from nbv.evaluate.report import seed_table
+
+    runs = []  # fixed_tour is ahead after 1 action, random after the last (2)
+    for seed, (tour, rand) in enumerate((([0.75, 0.8], [0.6, 0.85]), ([0.7, 0.8], [0.65, 0.9]))):
+        runs.append(tmp_path / f"s{seed}")
+        curves = {"agent": [0.5, 0.8, 0.9], "fixed_tour": [0.5, *tour], "random": [0.5, *rand]}
+        _fake_evaluation(runs[-1], curves, {p: {"deployable": True} for p in curves})
+    lines = seed_table(runs)
+    at = next(i for i, line in enumerate(lines) if "strongest after each k" in line)
+    assert lines[at + 2] == "| agent | runs | k = 1 | k = 2 |"
+    half = stats.t.ppf(0.975, 1) * np.std([5.0, 10.0], ddof=1) / np.sqrt(2)
+    tour = f"fixed_tour: +5.0, +10.0: +7.5 [{7.5 - half:+.1f}, {7.5 + half:+.1f}]"
+    rand = f"random: +5.0, +0.0: +2.5 [{2.5 - half:+.1f}, {2.5 + half:+.1f}]"
+    assert lines[at + 4] == f"| a5 | 2 | {tour} | {rand} |"
+    # the one strongest baseline (after all actions) is random at every k
+    assert "| a5 | random | 2 | +20.0, +15.0: " in "\n".join(lines)
+
+
 def test_a_delta_mode_agent_is_evaluated_beside_the_baselines(tiny_run, tmp_path):
     """With env.action_mode=delta the baselines raised "baselines command absolute poses" in
     the middle of the evaluation; now they get an env of their own that reads poses, on the

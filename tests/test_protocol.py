@@ -288,7 +288,9 @@ def test_evaluation_starts_are_disjoint_from_validation_and_training_starts(tmp_
     assert not np.allclose(val["pose"][:3], test["pose"][:3])
 
 
-def _summary(by_k: dict[str, list[tuple[float, float, float]]]) -> object:
+def _summary(
+    by_k: dict[str, list[tuple[float, float, float]]], random: tuple[float, ...] = (0.55, 0.6, 0.6)
+) -> object:
     from nbv.results import EvalSummary
 
     def h(final: float, deployable: bool, curve: list[float]) -> dict:
@@ -312,7 +314,7 @@ def _summary(by_k: dict[str, list[tuple[float, float, float]]]) -> object:
         greedy_candidates=2,
         policies={
             "agent": h(0.8, True, [0.5, 0.7, 0.75, 0.8]),
-            "random": h(0.6, True, [0.5, 0.55, 0.6, 0.6]),
+            "random": h(random[-1], True, [0.5, *random]),
             "fixed_tour": h(0.7, True, [0.5, 0.65, 0.7, 0.7]),
             "random_blind": h(0.4, True, [0.5, 0.4, 0.4, 0.4]),
             "greedy_fused": h(0.9, False, [0.5, 0.8, 0.9, 0.9]),  # uses the simulator
@@ -369,6 +371,28 @@ def test_the_headline_compares_the_agent_with_the_strongest_label_free_baseline(
     assert pointer in headline([behind], "quick")[4]
     assert not any(pointer in line for line in headline([ahead], "quick"))
     assert not any(pointer in line for line in headline([behind], "standard"))
+
+
+def test_the_headline_names_the_strongest_baseline_after_each_k_when_it_is_another():
+    from nbv.evaluate.report import headline
+
+    zero = (0.0, 0.0, 0.0)
+    tour = [zero, (0.05, 0.01, 0.09), (0.05, -0.02, 0.12), (0.1, 0.02, 0.2)]
+    rand = [zero, (0.02, -0.03, 0.07), (0.15, 0.1, 0.2), (0.2, 0.1, 0.3)]
+    # fixed_tour is the strongest after all actions (0.7 against 0.6), random after 1 (0.68)
+    lines = headline([_summary({"fixed_tour": tour, "random": rand}, random=(0.68, 0.6, 0.6))])
+    assert "agent5-deployable does not beat fixed_tour" in lines[2]
+    strict = (
+        "agent5-deployable minus the label-free baseline strongest after each k: random after 1 "
+        "(+2.0 [-3.0, +7.0]), fixed_tour after 2 (+5.0 [-2.0, +12.0]), fixed_tour after 3 "
+        "(**+10.0 [+2.0, +20.0]**)."
+    )
+    assert strict in lines
+    assert lines[lines.index(strict) + 2].startswith("(The strongest after each k is picked")
+    # the same baseline strongest at every k: no such line
+    assert not any(
+        "strongest after each k" in line for line in headline([_summary({"fixed_tour": tour})])
+    )
 
 
 def test_an_evaluation_of_the_blind_protocol_is_read_with_the_blind_names(tmp_path):

@@ -260,6 +260,7 @@ def seed_table(runs: list[Path]) -> list[str]:
             f"|---|---|---|{rule}|",
             *_seed_rows(head_rows, ks, _difference_cell),
             "",
+            *_best_at_each_k_rows(per_run, acc, diffs, ks),
             *lines,
         ]
     if diffs:
@@ -296,12 +297,48 @@ def _seed_verdicts(head_rows: dict[str, dict[str, list[list[float]]]], ks: list[
     return out
 
 
+def _best_at_each_k_rows(
+    per_run: _PerRun,
+    acc: dict[str, dict[str, list[list[float]]]],
+    diffs: dict[str, dict[str, list[list[float]]]],
+    ks: list[int],
+) -> list[str]:
+    """Each deployable agent minus the label-free baseline with the highest mean fused accuracy
+    after each k (which may differ from k to k): the stricter reading of "the strongest"."""
+    best = {k: _strongest_over_runs(per_run, acc, k) for k in ks}
+    rows = []
+    for agent in sorted(best[ks[-1]]):
+        picks = [best[k].get(agent, "") for k in ks]
+        if any(p not in diffs.get(agent, {}) for p in picks):
+            continue
+        cells = [
+            f"{p}: {_difference_cell([c[k] for c in diffs[agent][p]])}"
+            for k, p in zip(ks, picks, strict=True)
+        ]
+        rows.append(f"| {agent} | {len(diffs[agent][picks[0]])} | " + " | ".join(cells) + " |")
+    if not rows:
+        return []
+    head = " | ".join(f"k = {k}" for k in ks)
+    return [
+        "The same agents minus the label-free baseline that is strongest after each k (the "
+        "highest mean fused accuracy after k actions over the runs, picked at each k after "
+        "looking, so it may differ from k to k and favours the baselines): that baseline, each "
+        "run's difference, then mean [95 % t-interval over the runs].",
+        "",
+        f"| agent | runs | {head} |",
+        f"|---|---|{'|'.join('---' for _ in ks)}|",
+        *rows,
+        "",
+    ]
+
+
 def _strongest_over_runs(
-    per_run: _PerRun, acc: dict[str, dict[str, list[list[float]]]]
+    per_run: _PerRun, acc: dict[str, dict[str, list[list[float]]]], k: int = -1
 ) -> dict[str, str]:
     """deployable agent -> its strongest label-free baseline over the runs: of the deployable
     policies other than the agent that every run of the agent has, the highest mean fused
-    accuracy after all actions (a tie: the first in the evaluation's order)."""
+    accuracy after all actions (after ``k`` actions where given; a tie: the first in the
+    evaluation's order)."""
     deployable = {
         (agent, policy)
         for by_agent in per_run
@@ -313,7 +350,7 @@ def _strongest_over_runs(
     for agent, by_policy in acc.items():
         runs = len(by_policy.get("agent", []))
         means = {  # only baselines of every run the agent is in: the same runs compared
-            p: float(np.mean([c[-1] for c in cs]))
+            p: float(np.mean([c[k] for c in cs]))
             for p, cs in by_policy.items()
             if p != "agent" and (agent, p) in deployable and len(cs) == runs
         }
@@ -550,7 +587,8 @@ def headline(summaries: list[EvalSummary], preset: str | None = None) -> list[st
     ``preset`` where an agent does not beat it at every k, one more sentence points to the
     standard preset."""
     out: list[str] = []
-    rows = []
+    rows: list[str] = []
+    strict: list[str] = []
     beaten_everywhere = True
     for s in summaries:
         if s.observation != "deployable" or "agent" not in s.policies:
@@ -571,6 +609,13 @@ def headline(summaries: list[EvalSummary], preset: str | None = None) -> list[st
                 f"{_pct(a.fused_after(k, s.steps))} | {_pct(b.fused_after(k, s.steps))} | "
                 f"{_diff_cell(by_k[k] if k < len(by_k) else None)} |"
             )
+        per_k = _strongest_at_each_k(s, ks)
+        if any(p != best for _, p, _ in per_k):
+            cells = ", ".join(f"{p} after {k} ({_diff_cell(d)})" for k, p, d in per_k)
+            strict += [
+                f"{s.agent} minus the label-free baseline strongest after each k: {cells}.",
+                "",
+            ]
     if not rows:
         return [
             "No deployable agent evaluated yet (e.g. `nbv evaluate --agent agent5-deployable`): "
@@ -603,7 +648,31 @@ def headline(summaries: list[EvalSummary], preset: str | None = None) -> list[st
         "the interval is above zero.",
         "",
     ]
+    if strict:  # another baseline is ahead after some k: the stricter comparison beside it
+        lines += [
+            *strict,
+            "(The strongest after each k is picked after looking, so it favours the baselines.)",
+            "",
+        ]
     return lines + _all_policies(summaries)
+
+
+def _strongest_at_each_k(s: EvalSummary, ks: list[int]) -> list[tuple[int, str, Any]]:
+    """(k, the label-free baseline with the highest fused accuracy after k actions, the
+    agent minus it, paired) for each k the evaluation has the paired difference of."""
+    label_free = [p for p, h in s.policies.items() if p != "agent" and h.deployable]
+    out = []
+    for k in ks:
+        after = {
+            p: acc
+            for p in label_free
+            if k < len(s.agent_minus_policy_fused_by_k.get(p, []))
+            and (acc := s.policies[p].fused_after(k, s.steps)) is not None
+        }
+        if after:  # a tie: the first in the evaluation's order
+            p = max(after, key=lambda p: after[p])
+            out.append((k, p, s.agent_minus_policy_fused_by_k[p][k]))
+    return out
 
 
 def _all_policies(summaries: list[EvalSummary]) -> list[str]:
