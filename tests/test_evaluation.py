@@ -356,12 +356,21 @@ def test_the_seed_table_gives_the_agent_minus_the_strongest_baseline_at_each_k(t
 
     from nbv.evaluate.report import seed_table
 
-    runs = []  # fixed_tour is ahead after 1 action, random after the last (2)
-    for seed, (tour, rand) in enumerate((([0.75, 0.8], [0.6, 0.85]), ([0.7, 0.8], [0.65, 0.9]))):
-        runs.append(tmp_path / f"s{seed}")
-        curves = {"agent": [0.5, 0.8, 0.9], "fixed_tour": [0.5, *tour], "random": [0.5, *rand]}
-        _fake_evaluation(runs[-1], curves, {p: {"deployable": True} for p in curves})
-    lines = seed_table(runs)
+    def runs_with(tours: tuple[list[float], ...], folder: str) -> list:
+        runs = []
+        for seed, (tour, rand) in enumerate(zip(tours, ([0.6, 0.85], [0.65, 0.9]), strict=True)):
+            runs.append(tmp_path / folder / f"s{seed}")
+            curves = {
+                "agent": [0.5, 0.8, 0.9],
+                "fixed_tour": [0.5, *tour],
+                "random": [0.5, *rand],
+                "greedy": [0.5, 0.95, 0.95],  # ahead at every k, but not label-free
+            }
+            _fake_evaluation(runs[-1], curves, {p: {"deployable": p != "greedy"} for p in curves})
+        return runs
+
+    # fixed_tour is ahead after 1 action, random after the last (2)
+    lines = seed_table(runs_with(([0.75, 0.8], [0.7, 0.8]), "tour_first"))
     at = next(i for i, line in enumerate(lines) if "strongest after each k" in line)
     assert lines[at + 2] == "| agent | runs | k = 1 | k = 2 |"
     half = stats.t.ppf(0.975, 1) * np.std([5.0, 10.0], ddof=1) / np.sqrt(2)
@@ -370,6 +379,10 @@ def test_the_seed_table_gives_the_agent_minus_the_strongest_baseline_at_each_k(t
     assert lines[at + 4] == f"| a5 | 2 | {tour} | {rand} |"
     # the one strongest baseline (after all actions) is random at every k
     assert "| a5 | random | 2 | +20.0, +15.0: " in "\n".join(lines)
+    # random strongest after every k: the stricter table would repeat that one, so it is left out
+    same = seed_table(runs_with(([0.55, 0.8], [0.5, 0.8]), "random_always"))
+    assert "| a5 | random | 2 |" in "\n".join(same)
+    assert not any("strongest after each k" in line for line in same)
 
 
 def test_a_delta_mode_agent_is_evaluated_beside_the_baselines(tiny_run, tmp_path):

@@ -380,7 +380,9 @@ def test_the_headline_names_the_strongest_baseline_after_each_k_when_it_is_anoth
     tour = [zero, (0.05, 0.01, 0.09), (0.05, -0.02, 0.12), (0.1, 0.02, 0.2)]
     rand = [zero, (0.02, -0.03, 0.07), (0.15, 0.1, 0.2), (0.2, 0.1, 0.3)]
     # fixed_tour is the strongest after all actions (0.7 against 0.6), random after 1 (0.68)
-    lines = headline([_summary({"fixed_tour": tour, "random": rand}, random=(0.68, 0.6, 0.6))])
+    # (greedy_fused, ahead of both at every k, uses the simulator: never the one compared)
+    by_k = {"fixed_tour": tour, "random": rand, "greedy_fused": rand}
+    lines = headline([_summary(by_k, random=(0.68, 0.6, 0.6))])
     assert "agent5-deployable does not beat fixed_tour" in lines[2]
     strict = (
         "agent5-deployable minus the label-free baseline strongest after each k: random after 1 "

@@ -7,8 +7,10 @@ For each run folder: its stages' seconds (``timings.json``) replayed through the
 :func:`nbv.study.study_tasks`' order), for the order of today's code and for every order of the
 stage kinds after the classifiers, so an order is chosen on measured stage times rather than
 guessed. The image sets come first in every order (every stage reads them). Prints JSON:
-per run, the seconds of work over ``jobs`` (the bound), today's order's replayed wall time,
-and the best orders'.
+per run, a lower bound (the image sets, then the rest of the work spread over ``jobs``),
+today's order's replayed wall time, the best orders' and, with ``--order``, that order's
+(e.g. the order before 2026-12-21: ``--order classifier_evaluation,agent,baselines,evaluation``).
+A stage missing from timings.json stops the replay (it would count as 0 s).
 """
 
 from __future__ import annotations
@@ -32,6 +34,8 @@ def stage_key(task) -> str:  # the name record_time gives a task's seconds in ti
 
 
 def replay(tasks, seconds: dict[str, float], jobs: int) -> float:
+    """The study's wall time (s) were its stages as long as ``seconds`` says: the image sets,
+    then ``tasks`` scheduled as :func:`nbv.study.run_tasks` does."""
     from nbv.study import ready_tasks
 
     known = {t.name for t in tasks}
@@ -41,11 +45,19 @@ def replay(tasks, seconds: dict[str, float], jobs: int) -> float:
             if len(running) >= jobs:
                 break
             pending.remove(task)
-            running.append((now + seconds.get(stage_key(task), 0.0), task.name))
+            if stage_key(task) not in seconds:
+                raise SystemExit(f"timings.json has no {stage_key(task)!r}: a study not finished?")
+            running.append((now + seconds[stage_key(task)], task.name))
         running.sort()
         now, name = running.pop(0)
         done.add(name)
-    return now
+    return round(seconds.get("dataset", 0.0) + now, 1)
+
+
+def in_order(tasks, kinds: tuple[str, ...]):
+    """``tasks`` with the classifiers first, then each of ``kinds`` (each kind's own order kept)."""
+    rank = {k: i for i, k in enumerate(("classifier", *kinds))}
+    return sorted(tasks, key=lambda t: rank[t.kind])
 
 
 def main() -> int:
@@ -53,7 +65,10 @@ def main() -> int:
     ap.add_argument("runs", nargs="+", type=Path)
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--best", type=int, default=3, help="how many of the best orders to print")
+    ap.add_argument("--order", help="also replay this order of " + ",".join(KINDS))
     args = ap.parse_args()
+    if args.order and sorted(args.order.split(",")) != sorted(KINDS):
+        ap.error(f"--order: invalid value {args.order!r} (allowed: {', '.join(KINDS)}, each once)")
     from nbv.config import load_config
     from nbv.study import study_tasks
 
@@ -62,17 +77,20 @@ def main() -> int:
         seconds = json.loads((run / "timings.json").read_text())
         tasks = study_tasks(load_config(run / "config.yaml"))
         first = seconds.get("dataset", 0.0)
-        orders = []
-        for perm in itertools.permutations(KINDS):
-            rank = {k: i for i, k in enumerate(("classifier", *perm))}
-            ordered = sorted(tasks, key=lambda t: rank[t.kind])  # stable: keeps each kind's order
-            orders.append((round(first + replay(ordered, seconds, args.jobs), 1), list(perm)))
-        orders.sort()
+
+        orders = sorted(
+            (replay(in_order(tasks, perm), seconds, args.jobs), list(perm))
+            for perm in itertools.permutations(KINDS)
+        )
+        rest = sum(seconds.values()) - first
         out[str(run)] = {
-            "work_over_jobs_s": round(sum(seconds.values()) / args.jobs, 1),
-            "this_code_s": round(first + replay(tasks, seconds, args.jobs), 1),
+            "bound_s": round(first + rest / args.jobs, 1),
+            "this_code_s": replay(tasks, seconds, args.jobs),
             "best_orders": [{"s": s, "after_classifiers": p} for s, p in orders[: args.best]],
         }
+        if args.order:
+            order = in_order(tasks, tuple(args.order.split(",")))
+            out[str(run)]["order_s"] = replay(order, seconds, args.jobs)
         wall = run / "wall_time.json"
         if wall.exists():
             out[str(run)]["recorded_wall_s"] = json.loads(wall.read_text())

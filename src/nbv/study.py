@@ -201,7 +201,8 @@ def _stop_workers(pool: Any) -> None:
 
 def reproduce(cfg: ExperimentConfig, run: Path, jobs: int = 1) -> tuple[Path, Path]:
     """The whole study in one resumable run folder: image sets -> the three classifiers ->
-    their evaluation -> the agents -> evaluation with baselines -> report. Each stage resumes
+    the baselines and the classifiers' evaluation -> the agents -> their evaluation -> report
+    (:func:`study_tasks`). Each stage resumes
     where it stopped, so the same command after a crash finishes the study. With ``jobs`` > 1
     the stages that do not depend on each other run at once (:func:`run_tasks`)."""
     t0 = time.perf_counter()

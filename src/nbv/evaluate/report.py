@@ -260,7 +260,7 @@ def seed_table(runs: list[Path]) -> list[str]:
             f"|---|---|---|{rule}|",
             *_seed_rows(head_rows, ks, _difference_cell),
             "",
-            *_best_at_each_k_rows(per_run, acc, diffs, ks),
+            *_best_at_each_k_rows(per_run, acc, diffs, ks, strongest),
             *lines,
         ]
     if diffs:
@@ -302,15 +302,19 @@ def _best_at_each_k_rows(
     acc: dict[str, dict[str, list[list[float]]]],
     diffs: dict[str, dict[str, list[list[float]]]],
     ks: list[int],
+    strongest: dict[str, str],
 ) -> list[str]:
     """Each deployable agent minus the label-free baseline with the highest mean fused accuracy
-    after each k (which may differ from k to k): the stricter reading of "the strongest"."""
+    after each k (which may differ from k to k): the stricter reading of "the strongest", for
+    the agents where it is not ``strongest`` (after all actions) at every k."""
     best = {k: _strongest_over_runs(per_run, acc, k) for k in ks}
     rows = []
     for agent in sorted(best[ks[-1]]):
         picks = [best[k].get(agent, "") for k in ks]
         if any(p not in diffs.get(agent, {}) for p in picks):
             continue
+        if all(p == strongest.get(agent) for p in picks):
+            continue  # the table above already is this one
         cells = [
             f"{p}: {_difference_cell([c[k] for c in diffs[agent][p]])}"
             for k, p in zip(ks, picks, strict=True)
