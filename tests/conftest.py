@@ -98,3 +98,30 @@ def policy_headline(**values: object) -> dict[str, object]:
         "accuracy_fused_ci95": [None, None],
     }
     return {**base, **values}
+
+
+def fake_evaluation(
+    run, curves: dict[str, list[float]], extra: dict[str, dict] | None = None
+) -> None:
+    """An evaluation folder of agent ``a5`` with the given fused-accuracy curves per policy
+    (``extra``: more of a policy's metrics.json)."""
+    from nbv.io import atomic_write_json
+    from nbv.results import EvalSummary
+    from nbv.run import RunLayout
+
+    files = RunLayout(run).evaluation("a5")
+    for policy, curve in curves.items():
+        metrics = {"accuracy_vs_actions": {"fused": curve}, **(extra or {}).get(policy, {})}
+        atomic_write_json(files.metrics(policy), metrics)
+    EvalSummary(
+        agent="a5",
+        preset="tiny",
+        mode="robot",
+        classifier="robot_pre",
+        observation="deployable",
+        episodes_per_object=1,
+        steps=len(next(iter(curves.values()))) - 1,
+        greedy_candidates=2,
+        policies={p: policy_headline(accuracy_fused_vs_actions=c) for p, c in curves.items()},
+        agent_minus_policy_fused={},
+    ).to_json(files.summary)

@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from conftest import policy_headline, tiny_copy
+from conftest import fake_evaluation, tiny_copy
 from nbv.classifier.metrics import fuse_probabilities
 from nbv.config import load_config
 from nbv.env import NextBestViewEnv
@@ -233,33 +233,6 @@ def test_what_each_policy_knows():
     assert all(knowledge(n).deployable for n in ("start_only", "random", "sweep"))
 
 
-def _fake_evaluation(
-    run, curves: dict[str, list[float]], extra: dict[str, dict] | None = None
-) -> None:
-    """An evaluation folder of agent ``a5`` with the given fused-accuracy curves per policy
-    (``extra``: more of a policy's metrics.json)."""
-    from nbv.io import atomic_write_json
-    from nbv.results import EvalSummary
-    from nbv.run import RunLayout
-
-    files = RunLayout(run).evaluation("a5")
-    for policy, curve in curves.items():
-        metrics = {"accuracy_vs_actions": {"fused": curve}, **(extra or {}).get(policy, {})}
-        atomic_write_json(files.metrics(policy), metrics)
-    EvalSummary(
-        agent="a5",
-        preset="tiny",
-        mode="robot",
-        classifier="robot_pre",
-        observation="deployable",
-        episodes_per_object=1,
-        steps=len(next(iter(curves.values()))) - 1,
-        greedy_candidates=2,
-        policies={p: policy_headline(accuracy_fused_vs_actions=c) for p, c in curves.items()},
-        agent_minus_policy_fused={},
-    ).to_json(files.summary)
-
-
 def test_seed_table_gives_each_seeds_paired_difference_and_a_t_interval(tmp_path):
     from scipy import stats
 
@@ -270,7 +243,7 @@ def test_seed_table_gives_each_seeds_paired_difference_and_a_t_interval(tmp_path
     runs = []
     for seed, rand in enumerate(random_by_seed):
         runs.append(tmp_path / f"s{seed}")
-        _fake_evaluation(runs[-1], {"agent": agent, "random": rand})
+        fake_evaluation(runs[-1], {"agent": agent, "random": rand})
     lines = seed_table(runs)
     at = next(i for i, line in enumerate(lines) if line.startswith("| agent | minus"))
     assert lines[at].endswith("| k = 1 | k = 2 | k = 3 |")  # steps = 3: SEED_KS up to it
@@ -310,7 +283,7 @@ def test_seed_table_gives_the_most_confident_view_and_the_refusals_over_the_seed
             },
             "random": {"refused_actions": refused, "new_views_per_episode": 2.0 - refused},
         }
-        _fake_evaluation(runs[-1], {"agent": [0.5, 0.9], "random": [0.5, 0.6]}, extra)
+        fake_evaluation(runs[-1], {"agent": [0.5, 0.9], "random": [0.5, 0.6]}, extra)
     lines = seed_table(runs)
     at = next(i for i, line in enumerate(lines) if "most confident single view" in line)
     assert "| a5 | agent | 3 | 70.0 [70.0, 70.0] |" in lines[at:]
@@ -331,7 +304,7 @@ def test_the_seed_table_names_the_strongest_label_free_baseline_over_the_runs(tm
     for seed, (tour, rand) in enumerate(((0.7, 0.6), (0.6, 0.65), (0.75, 0.6))):
         runs.append(tmp_path / f"s{seed}")
         curves = {"agent": 0.8, "fixed_tour": tour, "random": rand, "greedy": 0.95}
-        _fake_evaluation(
+        fake_evaluation(
             runs[-1],
             {p: [0.5, final] for p, final in curves.items()},
             {p: {"deployable": p != "greedy"} for p in curves},
@@ -366,7 +339,7 @@ def test_the_seed_table_gives_the_agent_minus_the_strongest_baseline_at_each_k(t
                 "random": [0.5, *rand],
                 "greedy": [0.5, 0.95, 0.95],  # ahead at every k, but not label-free
             }
-            _fake_evaluation(runs[-1], curves, {p: {"deployable": p != "greedy"} for p in curves})
+            fake_evaluation(runs[-1], curves, {p: {"deployable": p != "greedy"} for p in curves})
         return runs
 
     # fixed_tour is ahead after 1 action, random after the last (2)

@@ -6,7 +6,9 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from conftest import tiny_copy
+import numpy as np
+
+from conftest import fake_evaluation, tiny_copy
 
 
 def test_each_stage_records_what_made_it(tmp_path: Path):
@@ -51,6 +53,39 @@ def test_results_document_groups_runs_into_studies_and_says_what_made_them(
     assert "not recorded" not in rows[f"`{a}`"] and "cores" in rows[f"`{a}`"]
     assert "not recorded (made before provenance.json)" in rows[f"`{c}`"]
     assert "| 0 | 1.0 | - |" in text  # a's stages summed: 60 s
+
+
+def test_each_study_with_evaluations_gets_a_figure_of_its_curves_over_the_seeds(
+    tiny_run: Path, tmp_path: Path
+):
+    from nbv.cli import main
+    from nbv.evaluate.report import seed_curves
+
+    runs = []
+    for seed, rand in enumerate(([0.5, 0.6, 0.7], [0.5, 0.7, 0.7])):
+        run, _ = tiny_copy(tiny_run, tmp_path / f"s{seed}", [f"seed={seed}"], parts=("images",))
+        curves = {"agent": [0.5, 0.8, 0.9], "random": rand, "oracle": [0.5, 1.0, 1.0]}
+        fake_evaluation(run, curves, {p: {"deployable": p != "oracle"} for p in curves})
+        runs.append(run)
+    # the agent first, then its label-free baselines; not the oracle (it uses the label)
+    curves = seed_curves(runs)
+    assert list(curves) == ["a5"] and list(curves["a5"]) == ["agent", "random"]
+    mean, lo, hi = curves["a5"]["random"]
+    assert np.allclose(mean, [0.5, 0.65, 0.7]) and lo is not None and hi is not None
+    assert lo[1] < 0.65 < hi[1] and np.isclose(lo[2], 0.7) and np.isclose(hi[2], 0.7)  # no spread
+    assert seed_curves(runs[:1])["a5"]["agent"] == ([0.5, 0.8, 0.9], None, None)
+
+    docs = tmp_path / "docs"
+    (docs / "results").mkdir(parents=True)
+    (docs / "results" / "study-9-old.png").write_bytes(b"a study no longer in the document")
+    (docs / "results" / "keep.png").write_bytes(b"not one of the document's figures")
+    out = docs / "RESULTS.md"
+    assert main(["results", "--runs", *map(str, runs), "--out", str(out)]) == 0
+    figure = docs / "results" / "study-1-tiny.png"
+    assert figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "](results/study-1-tiny.png)" in out.read_text()
+    assert not (docs / "results" / "study-9-old.png").exists()
+    assert (docs / "results" / "keep.png").exists()
 
 
 def test_the_results_document_in_docs_is_the_commands_output():

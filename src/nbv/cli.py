@@ -265,8 +265,9 @@ def cmd_results(args: argparse.Namespace) -> None:
     from nbv.io import atomic_write_text
 
     command = "nbv results --runs " + " ".join(args.runs) + f" --out {args.out}"
-    atomic_write_text(args.out, results_markdown([Path(r) for r in args.runs], command))
-    print(f"wrote {args.out}")
+    figures = Path(args.out).parent / "results"
+    atomic_write_text(args.out, results_markdown([Path(r) for r in args.runs], command, figures))
+    print(f"wrote {args.out} (figures: {figures})")
 
 
 def cmd_reproduce(args: argparse.Namespace) -> None:

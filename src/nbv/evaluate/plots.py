@@ -259,3 +259,48 @@ def accuracy_vs_actions(
     fig.suptitle(title, fontsize=10)
     fig.subplots_adjust(bottom=0.28, top=0.86, wspace=0.08)
     _save(fig, path)
+
+
+def seed_accuracy_curves(
+    curves: dict[str, dict[str, tuple[list[float], list[float] | None, list[float] | None]]],
+    path: Path,
+    title: str,
+) -> None:
+    """One panel per deployable agent: its fused accuracy after k actions and its label-free
+    baselines', each the mean over the runs (seeds); shaded: the agent's 95 % t-interval over
+    the runs (:func:`nbv.evaluate.report.seed_curves`), none with one run."""
+    plt = _plt()
+    agents = list(curves)
+    fig, axes = plt.subplots(1, len(agents), figsize=(5.2 * len(agents), 4.2), squeeze=False)
+    for ax, agent in zip(axes[0], agents, strict=True):
+        looks = policy_styles(list(curves[agent]))
+        for policy, (mean, lo, hi) in curves[agent].items():
+            look = looks[policy]
+            x = np.arange(len(mean)) + look["offset"]
+            ax.plot(
+                x,
+                [100 * v for v in mean],
+                color=look["color"],
+                marker=look["marker"],
+                ls=look["ls"],
+                lw=look["lw"],
+                ms=4,
+                label=agent if policy == "agent" else policy,
+            )
+            if policy == "agent" and lo is not None and hi is not None:
+                band = np.arange(len(lo)) + look["offset"]
+                ax.fill_between(
+                    band,
+                    [100 * v for v in lo],
+                    [100 * v for v in hi],
+                    color=look["color"],
+                    alpha=0.15,
+                )
+        ax.set_title(agent, fontsize=9)
+        ax.set_xlabel("actions after the start view (k)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="lower right")
+    axes[0][0].set_ylabel("fused accuracy (%), label-free")
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    _save(fig, path)

@@ -206,6 +206,44 @@ def _seed_rows(
     ]
 
 
+#: a curve over runs for a figure: the mean after k = 0..T and its 95 % t-interval (None with
+#: one run)
+SeedCurve = tuple[list[float], list[float] | None, list[float] | None]
+
+
+def seed_curves(runs: list[Path]) -> dict[str, dict[str, SeedCurve]]:
+    """deployable agent -> the agent and its label-free baselines (those every run of the agent
+    has) -> the fused accuracy after k actions over the runs (:data:`SeedCurve`): what the
+    seed tables give at a few k, for a figure."""
+    per_run = _seed_metrics(runs)
+    acc = _across_runs(_curves(per_run, "fused"))
+    deployable = {
+        (agent, policy)
+        for by_agent in per_run
+        for agent, by_policy in by_agent.items()
+        for policy, m in by_policy.items()
+        if m.get("deployable")
+    }
+    out: dict[str, dict[str, SeedCurve]] = {}
+    for agent, by_policy in sorted(acc.items()):
+        if (agent, "agent") not in deployable:
+            continue
+        n = len(by_policy["agent"])
+        kept = ["agent", *(p for p in by_policy if p != "agent")]
+        out[agent] = {}
+        for p in kept:
+            cs = by_policy[p]
+            if (agent, p) not in deployable or len(cs) != n:
+                continue
+            steps = min(len(c) for c in cs)
+            cis = [_t_interval([c[k] for c in cs]) for k in range(steps)]
+            mean = [float(np.mean([c[k] for c in cs])) for k in range(steps)]
+            lo = [ci[1] for ci in cis if ci is not None] if n > 1 else None
+            hi = [ci[2] for ci in cis if ci is not None] if n > 1 else None
+            out[agent][p] = (mean, lo, hi)
+    return out
+
+
 def seed_table(runs: list[Path]) -> list[str]:
     """Across runs that differ only in their seed: each agent's and policy's label-free
     accuracy after k actions (fused probabilities; the most confident single view), its refused

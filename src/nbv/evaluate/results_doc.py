@@ -138,7 +138,24 @@ def _times(group: list[tuple[Path, ExperimentConfig]]) -> list[str]:
     ]
 
 
-def study_section(group: list[tuple[Path, ExperimentConfig]]) -> list[str]:
+def _figure(group: list[tuple[Path, ExperimentConfig]], path: Path, title: str) -> bool:
+    """The study's deployable agents and their label-free baselines after k actions, over the
+    seeds, as a figure at ``path``; False (nothing written) if no run has an evaluation."""
+    from nbv.evaluate.plots import seed_accuracy_curves
+    from nbv.evaluate.report import seed_curves
+
+    curves = {a: c for a, c in seed_curves([r for r, _ in group]).items() if c}
+    if not curves:
+        return False
+    seed_accuracy_curves(curves, path, title)
+    return True
+
+
+def study_section(
+    group: list[tuple[Path, ExperimentConfig]], figure: tuple[Path, str] | None = None
+) -> list[str]:
+    """One study's section; with ``figure`` (the file to write, the link to it from the
+    document) its agents' curves over the seeds as a figure too."""
     from nbv.evaluate.report import seed_table
 
     cfg = group[0][1]
@@ -156,13 +173,24 @@ def study_section(group: list[tuple[Path, ExperimentConfig]]) -> list[str]:
         lines.append(f"| {c.seed} | `{run}` | {_as_now(c)} | {commit} | {machine} | {date} |")
     lines += ["", "### Classifiers", "", *_classifiers(group)]
     lines += ["### Agents and baselines (robot and objects mode, label-free decisions)", ""]
+    if figure and _figure(group, figure[0], f"{study}, {seeds}: fused accuracy after k actions"):
+        lines += [
+            f"![{study}, {seeds}: each deployable agent and its label-free baselines, fused "
+            f"accuracy after k actions]({figure[1]})",
+            "",
+            "The figure: each policy's mean over the seeds; shaded, the agent's 95 % "
+            "t-interval over the seeds (none with one seed).",
+            "",
+        ]
     lines += seed_table([r for r, _ in group])
     lines += ["### Time", "", *_times(group)]
     return lines
 
 
-def results_markdown(runs: list[Path], command: str) -> str:
-    """The document: a header naming the command that made it, then one section per study."""
+def results_markdown(runs: list[Path], command: str, figures: Path | None = None) -> str:
+    """The document: a header naming the command that made it, then one section per study.
+    ``figures``: a folder beside the document for each study's figure (``study-<i>-<preset>.png``,
+    linked as ``<folder name>/<file>``); the figures of this name no study has now are removed."""
     today = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d")
     lines = [
         "# Results",
@@ -175,6 +203,18 @@ def results_markdown(runs: list[Path], command: str) -> str:
         "history of the project's numbers is in CHANGELOG.md and git.",
         "",
     ]
-    for group in studies(runs):
-        lines += study_section(group)
+    linked = set()  # the figures this document shows
+    for i, group in enumerate(studies(runs), start=1):
+        figure = None
+        if figures is not None:
+            name = f"study-{i}-{group[0][1].name}.png"
+            figure = (figures / name, f"{figures.name}/{name}")
+        section = study_section(group, figure)
+        if figure and any(f"]({figure[1]})" in line for line in section):
+            linked.add(figure[0].name)
+        lines += section
+    if figures is not None and figures.is_dir():
+        for stale in figures.glob("study-*.png"):
+            if stale.name not in linked:
+                stale.unlink()
     return "\n".join(lines).rstrip() + "\n"
