@@ -415,6 +415,11 @@ def test_reproduce_with_two_jobs_gives_the_same_study(tiny_run: Path, tmp_path: 
     wall = json.loads(layout.wall_time.read_text())
     assert set(wall) == {"reproduce_jobs2"}
     assert "with --jobs 2" in (runs[2] / "report.md").read_text()
+    # a call that finds the study done (as a later `nbv sweep` does a finished seed) does no
+    # stage's work and adds nothing to the study's times
+    times = layout.timings.read_text(), layout.wall_time.read_text()
+    assert main(["reproduce", "--run", str(runs[2]), "--jobs", "2"]) == 0
+    assert (layout.timings.read_text(), layout.wall_time.read_text()) == times
 
 
 def test_reproduce_jobs_must_be_positive(tmp_path: Path, capsys):

@@ -263,6 +263,12 @@ def _load_or_create(
     return model
 
 
+def finished_training(cfg: ExperimentConfig, run: Path, name: str) -> TrainingSummary | None:
+    """The training summary of agent ``name`` in ``run`` if it has reached
+    ``agent.total_steps`` (else None)."""
+    return _finished(RunLayout(run).agent(name).dir, cfg)
+
+
 def _finished(out: Path, cfg: ExperimentConfig) -> TrainingSummary | None:
     """The training summary of an agent that has reached ``agent.total_steps`` (else None)."""
     files = AgentFiles(out)

@@ -88,6 +88,8 @@ class TrainResult:
     seconds: float
     checkpoint: Path
     stopped_early: bool = False
+    #: epochs this call trained (0: it found the training done)
+    epochs_this_call: int = 0
 
 
 # ----------------------------------------------------------------------------- augmentation
@@ -264,6 +266,7 @@ def train_classifier(
         log_dir=str(out_dir / "tensorboard"), purge_step=start_epoch if start_epoch > 1 else None
     )
     seconds = seconds_before
+    epochs_before = len(history)
     try:
         for epoch in range(start_epoch, epochs_total + 1):
             if stopped_early:
@@ -341,6 +344,7 @@ def train_classifier(
         seconds=seconds,
         checkpoint=best_path,
         stopped_early=stopped_early,
+        epochs_this_call=len(history) - epochs_before,
     )
 
 

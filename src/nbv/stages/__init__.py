@@ -21,7 +21,8 @@ def log(msg: str) -> None:
 
 
 def record_time(run: Path, stage: str, seconds: float, path: Path | None = None) -> None:
-    """Add this call's wall time to ``timings.json`` (or ``path``), summed over resumed calls.
+    """Add this call's wall time to ``timings.json`` (or ``path``), summed over resumed calls;
+    a stage calls it only when it did work (a call that finds it done adds nothing).
     Stages that run at once (``nbv reproduce --jobs``) update it under a lock."""
     from nbv.io import exclusive, read_json
 

@@ -49,14 +49,16 @@ def train_agent(
 ) -> TrainingSummary:
     """Train one agent; ``n_envs`` (parallel environments) is an execution choice, not part of
     the run's config."""
-    from nbv.agent.sac import train
+    from nbv.agent.sac import finished_training, train
 
     name, acfg = agent_config(cfg, agent, observation)
     if n_envs:
         acfg = with_overrides(acfg, f"agent.n_envs={n_envs}")
+    done = finished_training(acfg, run, name) is not None
     t0 = time.perf_counter()
     summary = train(acfg, run, name, log=log)
-    record_time(run, f"agent_{name}", time.perf_counter() - t0)
+    if not done:  # a call that found the agent trained adds nothing to the time
+        record_time(run, f"agent_{name}", time.perf_counter() - t0)
     return summary
 
 

@@ -58,7 +58,8 @@ def train_model(cfg: ExperimentConfig, run: Path, model: str) -> Any:
         log=lambda m: log(f"[{MODEL_LABELS[model]}] {m}"),
         class_names=data.class_names,
     )
-    record_time(run, f"classifier_{model}", time.perf_counter() - t0)
+    if result.epochs_this_call:  # a call that found the training done adds nothing
+        record_time(run, f"classifier_{model}", time.perf_counter() - t0)
     return result
 
 

@@ -93,8 +93,11 @@ def evaluate_baselines(cfg: ExperimentConfig, run: Path, agent: str) -> None:
     :func:`baselines_key`) then reuses them."""
     name, acfg = evaluation_config(cfg, agent)
     t0 = time.perf_counter()
-    _evaluate(cfg, run, agent, name, acfg, [p for p in acfg.eval.policies if p != "agent"])
-    record_time(run, f"baselines_{name}", time.perf_counter() - t0)
+    _, _, rolled_out = _evaluate(
+        cfg, run, agent, name, acfg, [p for p in acfg.eval.policies if p != "agent"]
+    )
+    if rolled_out:  # a call that reused every baseline's episodes adds nothing to the time
+        record_time(run, f"baselines_{name}", time.perf_counter() - t0)
 
 
 def evaluate_agent(cfg: ExperimentConfig, run: Path, agent: str) -> EvalSummary:
@@ -114,12 +117,13 @@ def evaluate_agent(cfg: ExperimentConfig, run: Path, agent: str) -> EvalSummary:
             f"agent {name!r} is not trained in {str(run)!r}: run `nbv agent train --agent {agent} --run {run}` first"
         )
     t0 = time.perf_counter()
-    results, names = _evaluate(cfg, run, agent, name, acfg, list(acfg.eval.policies))
+    results, names, rolled_out = _evaluate(cfg, run, agent, name, acfg, list(acfg.eval.policies))
     _figures(cfg, layout, name, names, results)
     summary = _summary(cfg, acfg, name, results)
     summary.to_json(layout.evaluation(name).summary)
     _log_evaluation(layout, name, summary)
-    record_time(run, f"eval_{name}", time.perf_counter() - t0)
+    if rolled_out:  # a call that found every policy's episodes done adds nothing to the time
+        record_time(run, f"eval_{name}", time.perf_counter() - t0)
     return summary
 
 
@@ -130,10 +134,10 @@ def _evaluate(
     name: str,
     acfg: ExperimentConfig,
     policies: list[str],
-) -> tuple[dict[str, dict[str, Any]], tuple[str, ...]]:
+) -> tuple[dict[str, dict[str, Any]], tuple[str, ...], bool]:
     """``policies`` of ``agent``'s evaluation (folder ``name``, config ``acfg``:
-    :func:`evaluation_config`) on its starts: each one's metrics (reused or computed), and the
-    object set's class names."""
+    :func:`evaluation_config`) on its starts: each one's metrics (reused or computed), the
+    object set's class names, and whether any policy was rolled out (not all reused)."""
     from nbv.agent.validation import validation_starts
     from nbv.env import NextBestViewEnv
 
@@ -164,12 +168,15 @@ def _evaluate(
         starts = validation_starts(
             evaluation_starts_config(acfg), env.n_classes, layout.eval_starts(mode)
         )
-        results = {p: _evaluate_policy(p, ctx, sharing, run, agent, env, starts) for p in policies}
+        results, rolled_out = {}, False
+        for p in policies:
+            results[p], fresh = _evaluate_policy(p, ctx, sharing, run, agent, env, starts)
+            rolled_out |= fresh
     finally:
         env.close()
         if base_env is not env:
             base_env.close()
-    return results, env.scene.object_set.names
+    return results, env.scene.object_set.names, rolled_out
 
 
 def _evaluate_policy(
@@ -180,9 +187,10 @@ def _evaluate_policy(
     agent: str,
     agent_env: Any,
     starts: dict[str, np.ndarray],
-) -> dict[str, Any]:
+) -> tuple[dict[str, Any], bool]:
     """One policy on the evaluation's starts: its metrics, reused while what they were computed
-    from is unchanged, else a rollout (``steps.csv``) and its metrics (``metrics.json``)."""
+    from is unchanged, else a rollout (``steps.csv``) and its metrics (``metrics.json``); and
+    whether it was rolled out."""
     from tqdm import tqdm
 
     from nbv.evaluate.metrics import evaluate_episodes, to_episodes
@@ -200,7 +208,7 @@ def _evaluate_policy(
     if files.metrics(policy_name).exists():
         done, why = _reusable(files, policy_name, inputs)
         if done is not None:
-            return done
+            return done, False
         log(f"[eval {name}/{policy_name}] {why}: evaluating again")
     if policy_name == "agent":
         from nbv.agent.backend import load_policy
@@ -215,7 +223,7 @@ def _evaluate_policy(
     else:
         shared = _from_another_agent(policy_name, sharing, files, inputs)
         if shared is not None:
-            return shared
+            return shared, False
         policy, env = cls.build(ctx), ctx.env
     bar = tqdm(
         total=len(starts["object"]), desc=f"eval {name}/{policy_name}", unit="episode", disable=None
@@ -232,7 +240,7 @@ def _evaluate_policy(
     # what the metrics were computed from
     metrics["steps_sha256"] = file_sha256(files.steps(policy_name))
     atomic_write_json(files.metrics(policy_name), metrics)
-    return metrics
+    return metrics, True
 
 
 def _sharing(

@@ -15,8 +15,9 @@ from nbv.stages import record_time
 def generate_dataset(cfg: ExperimentConfig, run: Path) -> ImageSetManifest:
     from tqdm import tqdm
 
-    from nbv.data.generate import generate_image_sets
+    from nbv.data.generate import chunks_to_make, generate_image_sets
 
+    todo = chunks_to_make(cfg, run)
     t0 = time.perf_counter()
     bar = tqdm(total=None, desc="image sets (chunks)", unit="chunk", disable=None)
 
@@ -29,5 +30,6 @@ def generate_dataset(cfg: ExperimentConfig, run: Path) -> ImageSetManifest:
         manifest = generate_image_sets(cfg, run, progress)
     finally:
         bar.close()
-    record_time(run, "dataset", time.perf_counter() - t0)
+    if todo:  # a call that found the image sets done adds nothing to the time
+        record_time(run, "dataset", time.perf_counter() - t0)
     return manifest
