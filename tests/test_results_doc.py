@@ -70,22 +70,27 @@ def test_each_study_with_evaluations_gets_a_figure_of_its_curves_over_the_seeds(
     # the agent first, then its label-free baselines; not the oracle (it uses the label)
     curves = seed_curves(runs)
     assert list(curves) == ["a5"] and list(curves["a5"]) == ["agent", "random"]
-    mean, lo, hi = curves["a5"]["random"]
+    mean, lo, hi, n = curves["a5"]["random"]
+    assert n == 2
     assert np.allclose(mean, [0.5, 0.65, 0.7]) and lo is not None and hi is not None
     assert lo[1] < 0.65 < hi[1] and np.isclose(lo[2], 0.7) and np.isclose(hi[2], 0.7)  # no spread
-    assert seed_curves(runs[:1])["a5"]["agent"] == ([0.5, 0.8, 0.9], None, None)
+    assert seed_curves(runs[:1])["a5"]["agent"] == ([0.5, 0.8, 0.9], None, None, 1)
 
     docs = tmp_path / "docs"
     (docs / "results").mkdir(parents=True)
-    (docs / "results" / "study-9-old.png").write_bytes(b"a study no longer in the document")
+    (docs / "results" / "RESULTS-study-9-old.png").write_bytes(b"a study no longer in it")
     (docs / "results" / "keep.png").write_bytes(b"not one of the document's figures")
+    other = docs / "OTHER.md"  # another document beside it keeps its own figures
+    assert main(["results", "--runs", str(runs[0]), "--out", str(other)]) == 0
     out = docs / "RESULTS.md"
     assert main(["results", "--runs", *map(str, runs), "--out", str(out)]) == 0
-    figure = docs / "results" / "study-1-tiny.png"
+    figure = docs / "results" / "RESULTS-study-1-tiny.png"
     assert figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    assert "](results/study-1-tiny.png)" in out.read_text()
-    assert not (docs / "results" / "study-9-old.png").exists()
+    assert "](results/RESULTS-study-1-tiny.png)" in out.read_text()
+    assert not (docs / "results" / "RESULTS-study-9-old.png").exists()
     assert (docs / "results" / "keep.png").exists()
+    assert (docs / "results" / "OTHER-study-1-tiny.png").exists()
+    assert "](results/OTHER-study-1-tiny.png)" in other.read_text()
 
 
 def test_the_results_document_in_docs_is_the_commands_output():

@@ -179,7 +179,7 @@ def ensure_dataset(
         timings = json.loads(RunLayout(run).timings.read_text())
         entry = {
             "run": str(run.relative_to(ROOT)) if run.is_relative_to(ROOT) else str(run),
-            "seconds": timings["dataset"],
+            "seconds": timings.get("dataset", 0.0),  # none: the image sets were there
             "images_per_set": manifest.images_per_set,
             "sets": manifest.sets,
             "workers": manifest.workers,

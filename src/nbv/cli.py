@@ -265,8 +265,9 @@ def cmd_results(args: argparse.Namespace) -> None:
     from nbv.io import atomic_write_text
 
     command = "nbv results --runs " + " ".join(args.runs) + f" --out {args.out}"
-    figures = Path(args.out).parent / "results"
-    atomic_write_text(args.out, results_markdown([Path(r) for r in args.runs], command, figures))
+    figures, prefix = Path(args.out).parent / "results", f"{Path(args.out).stem}-study"
+    text = results_markdown([Path(r) for r in args.runs], command, figures, prefix)
+    atomic_write_text(args.out, text)
     print(f"wrote {args.out} (figures: {figures})")
 
 

@@ -191,15 +191,6 @@ def chunk_problem(
     return None
 
 
-def chunks_to_make(cfg: ExperimentConfig, run: Path) -> list[int]:
-    """The chunks of ``run``'s image sets not finished yet (none: the image sets are done)."""
-    from nbv.objects import ObjectSet
-
-    layout = RunLayout(run).image_files
-    total = n_chunks(cfg, len(ObjectSet.from_config(cfg.scene.objects).names))
-    return [c for c in range(total) if not chunk_done(layout, c)]
-
-
 def chunk_done(layout: ImageFiles, chunk: int) -> bool:
     return chunk_problem(layout, chunk) is None
 
@@ -219,7 +210,7 @@ def generate_image_sets(
     total = n_chunks(cfg, len(names))
     for stale in layout.dir.glob("*/.*.tmp"):  # left by a killed run: never a finished chunk
         stale.unlink(missing_ok=True)
-    todo = chunks_to_make(cfg, run)
+    todo = [c for c in range(total) if not chunk_done(layout, c)]
     started = time.perf_counter()
     n_workers = min(workers or cfg.dataset.workers, max(1, len(todo)))
     done = total - len(todo)

@@ -262,7 +262,7 @@ def accuracy_vs_actions(
 
 
 def seed_accuracy_curves(
-    curves: dict[str, dict[str, tuple[list[float], list[float] | None, list[float] | None]]],
+    curves: dict[str, dict[str, tuple[list[float], list[float] | None, list[float] | None, int]]],
     path: Path,
     title: str,
 ) -> None:
@@ -274,7 +274,9 @@ def seed_accuracy_curves(
     fig, axes = plt.subplots(1, len(agents), figsize=(5.2 * len(agents), 4.2), squeeze=False)
     for ax, agent in zip(axes[0], agents, strict=True):
         looks = policy_styles(list(curves[agent]))
-        for policy, (mean, lo, hi) in curves[agent].items():
+        runs = 0
+        for policy, (mean, lo, hi, n) in curves[agent].items():
+            runs = max(runs, n)
             look = looks[policy]
             x = np.arange(len(mean)) + look["offset"]
             ax.plot(
@@ -296,7 +298,7 @@ def seed_accuracy_curves(
                     color=look["color"],
                     alpha=0.15,
                 )
-        ax.set_title(agent, fontsize=9)
+        ax.set_title(f"{agent} ({runs} seed{'s' if runs > 1 else ''})", fontsize=9)
         ax.set_xlabel("actions after the start view (k)")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, loc="lower right")

@@ -206,9 +206,9 @@ def _seed_rows(
     ]
 
 
-#: a curve over runs for a figure: the mean after k = 0..T and its 95 % t-interval (None with
-#: one run)
-SeedCurve = tuple[list[float], list[float] | None, list[float] | None]
+#: a curve over runs for a figure: the mean after k = 0..T, its 95 % t-interval (None with
+#: one run) and the number of runs
+SeedCurve = tuple[list[float], list[float] | None, list[float] | None, int]
 
 
 def seed_curves(runs: list[Path]) -> dict[str, dict[str, SeedCurve]]:
@@ -238,9 +238,12 @@ def seed_curves(runs: list[Path]) -> dict[str, dict[str, SeedCurve]]:
             steps = min(len(c) for c in cs)
             cis = [_t_interval([c[k] for c in cs]) for k in range(steps)]
             mean = [float(np.mean([c[k] for c in cs])) for k in range(steps)]
-            lo = [ci[1] for ci in cis if ci is not None] if n > 1 else None
-            hi = [ci[2] for ci in cis if ci is not None] if n > 1 else None
-            out[agent][p] = (mean, lo, hi)
+            if n > 1:  # every kept policy has n >= 2 curves: an interval at every k
+                lo = [ci[1] for ci in cis if ci is not None]
+                hi = [ci[2] for ci in cis if ci is not None]
+                out[agent][p] = (mean, lo, hi, n)
+            else:
+                out[agent][p] = (mean, None, None, n)
     return out
 
 

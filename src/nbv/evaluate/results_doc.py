@@ -138,6 +138,13 @@ def _times(group: list[tuple[Path, ExperimentConfig]]) -> list[str]:
     ]
 
 
+def _slug(name: str) -> str:
+    """A preset's name as a file name (a config's ``name`` is free text)."""
+    import re
+
+    return re.sub(r"[^A-Za-z0-9_.-]+", "-", name).strip("-") or "study"
+
+
 def _figure(group: list[tuple[Path, ExperimentConfig]], path: Path, title: str) -> bool:
     """The study's deployable agents and their label-free baselines after k actions, over the
     seeds, as a figure at ``path``; False (nothing written) if no run has an evaluation."""
@@ -187,10 +194,14 @@ def study_section(
     return lines
 
 
-def results_markdown(runs: list[Path], command: str, figures: Path | None = None) -> str:
+def results_markdown(
+    runs: list[Path], command: str, figures: Path | None = None, prefix: str = "study"
+) -> str:
     """The document: a header naming the command that made it, then one section per study.
-    ``figures``: a folder beside the document for each study's figure (``study-<i>-<preset>.png``,
-    linked as ``<folder name>/<file>``); the figures of this name no study has now are removed."""
+    ``figures``: a folder beside the document for each study's figure
+    (``<prefix>-<i>-<preset>.png``, linked as ``<folder name>/<file>``; the prefix names the
+    document, so documents sharing the folder keep their own); the figures of this prefix that
+    no study has now are removed."""
     today = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d")
     lines = [
         "# Results",
@@ -207,14 +218,14 @@ def results_markdown(runs: list[Path], command: str, figures: Path | None = None
     for i, group in enumerate(studies(runs), start=1):
         figure = None
         if figures is not None:
-            name = f"study-{i}-{group[0][1].name}.png"
+            name = f"{prefix}-{i}-{_slug(group[0][1].name)}.png"
             figure = (figures / name, f"{figures.name}/{name}")
         section = study_section(group, figure)
         if figure and any(f"]({figure[1]})" in line for line in section):
             linked.add(figure[0].name)
         lines += section
     if figures is not None and figures.is_dir():
-        for stale in figures.glob("study-*.png"):
+        for stale in figures.glob(f"{prefix}-*.png"):
             if stale.name not in linked:
                 stale.unlink()
     return "\n".join(lines).rstrip() + "\n"

@@ -15,13 +15,15 @@ from nbv.stages import record_time
 def generate_dataset(cfg: ExperimentConfig, run: Path) -> ImageSetManifest:
     from tqdm import tqdm
 
-    from nbv.data.generate import chunks_to_make, generate_image_sets
+    from nbv.data.generate import generate_image_sets
 
-    todo = chunks_to_make(cfg, run)
     t0 = time.perf_counter()
     bar = tqdm(total=None, desc="image sets (chunks)", unit="chunk", disable=None)
+    found: list[int] = []  # the chunks done when the call began (its first progress report)
 
     def progress(done: int, total: int) -> None:
+        if not found:
+            found.append(done)
         bar.total = total
         bar.n = done
         bar.refresh()
@@ -30,6 +32,6 @@ def generate_dataset(cfg: ExperimentConfig, run: Path) -> ImageSetManifest:
         manifest = generate_image_sets(cfg, run, progress)
     finally:
         bar.close()
-    if todo:  # a call that found the image sets done adds nothing to the time
+    if found[0] < manifest.chunks:  # a call that found the image sets done adds nothing
         record_time(run, "dataset", time.perf_counter() - t0)
     return manifest
