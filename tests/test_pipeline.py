@@ -418,14 +418,14 @@ def test_reproduce_with_two_jobs_gives_the_same_study(tiny_run: Path, tmp_path: 
     # a call that finds the study done (as a later `nbv sweep` does a finished seed) does no
     # stage's work and adds nothing to the study's times
     times = layout.timings.read_text(), layout.wall_time.read_text()
-    assert main(["reproduce", "--run", str(runs[2]), "--jobs", "2"]) == 0
+    assert main(["reproduce", "--run", str(runs[2]), "--jobs", "1"]) == 0
     assert (layout.timings.read_text(), layout.wall_time.read_text()) == times
     # one policy's episodes to redo: only that evaluation's stage and the call add time
     layout.evaluation("agent4").metrics("agent").unlink()
-    assert main(["reproduce", "--run", str(runs[2]), "--jobs", "2"]) == 0
+    assert main(["reproduce", "--run", str(runs[2]), "--jobs", "1"]) == 0
     before, after = json.loads(times[0]), json.loads(layout.timings.read_text())
     assert {k for k in after if after[k] != before.get(k)} == {"eval_agent4"}
-    assert json.loads(layout.wall_time.read_text())["reproduce_jobs2"] > wall["reproduce_jobs2"]
+    assert set(json.loads(layout.wall_time.read_text())) == {"reproduce_jobs2", "reproduce_jobs1"}
 
 
 def test_reproduce_jobs_must_be_positive(tmp_path: Path, capsys):
