@@ -268,7 +268,7 @@ def seed_accuracy_curves(
 ) -> None:
     """One panel per deployable agent: its fused accuracy after k actions and its label-free
     baselines', each the mean over the runs (seeds); shaded: the agent's 95 % t-interval over
-    the runs (:func:`nbv.evaluate.report.seed_curves`), none with one run."""
+    the runs (:func:`nbv.evaluate.report.seed_curves`), none with one run, drawn within 0-100 %."""
     plt = _plt()
     agents = list(curves)
     fig, axes = plt.subplots(1, len(agents), figsize=(5.2 * len(agents), 4.2), squeeze=False)
@@ -290,15 +290,11 @@ def seed_accuracy_curves(
                 label=agent if policy == "agent" else policy,
             )
             if policy == "agent" and lo is not None and hi is not None:
-                band = np.arange(len(lo)) + look["offset"]
-                ax.fill_between(
-                    band,
-                    [100 * v for v in lo],
-                    [100 * v for v in hi],
-                    color=look["color"],
-                    alpha=0.15,
-                )
+                band = np.arange(len(lo)) + look["offset"]  # drawn within 0-100 %
+                low, high = (100 * np.clip(np.asarray(v, dtype=float), 0, 1) for v in (lo, hi))
+                ax.fill_between(band, low, high, color=look["color"], alpha=0.15)
         ax.set_title(f"{agent} ({runs} seed{'s' if runs > 1 else ''})", fontsize=9)
+        ax.set_ylim(top=101)
         ax.set_xlabel("actions after the start view (k)")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, loc="lower right")

@@ -186,7 +186,7 @@ def study_section(
             f"accuracy after k actions]({figure[1]})",
             "",
             "The figure: each policy's mean over the seeds; shaded, the agent's 95 % "
-            "t-interval over the seeds (none with one seed).",
+            "t-interval over the seeds (none with one seed; drawn within 0-100 %).",
             "",
         ]
     lines += seed_table([r for r, _ in group])
