@@ -211,19 +211,24 @@ def _seed_rows(
 SeedCurve = tuple[list[float], list[float] | None, list[float] | None, int]
 
 
-def seed_curves(runs: list[Path]) -> dict[str, dict[str, SeedCurve]]:
-    """deployable agent -> the agent and its label-free baselines (those every run of the agent
-    has) -> the fused accuracy after k actions over the runs (:data:`SeedCurve`): what the
-    seed tables give at a few k, for a figure."""
-    per_run = _seed_metrics(runs)
-    acc = _across_runs(_curves(per_run, "fused"))
-    deployable = {
+def _deployable(per_run: _PerRun) -> set[tuple[str, str]]:
+    """(agent, policy) of the runs' label-free policies (no label, no look-ahead)."""
+    return {
         (agent, policy)
         for by_agent in per_run
         for agent, by_policy in by_agent.items()
         for policy, m in by_policy.items()
         if m.get("deployable")
     }
+
+
+def seed_curves(runs: list[Path]) -> dict[str, dict[str, SeedCurve]]:
+    """deployable agent -> the agent and its label-free baselines (those every run of the agent
+    has) -> the fused accuracy after k actions over the runs (:data:`SeedCurve`): what the
+    seed tables give at a few k, for a figure."""
+    per_run = _seed_metrics(runs)
+    acc = _across_runs(_curves(per_run, "fused"))
+    deployable = _deployable(per_run)
     out: dict[str, dict[str, SeedCurve]] = {}
     for agent, by_policy in sorted(acc.items()):
         if (agent, "agent") not in deployable:
@@ -384,13 +389,7 @@ def _strongest_over_runs(
     policies other than the agent that every run of the agent has, the highest mean fused
     accuracy after all actions (after ``k`` actions where given; a tie: the first in the
     evaluation's order)."""
-    deployable = {
-        (agent, policy)
-        for by_agent in per_run
-        for agent, by_policy in by_agent.items()
-        for policy, m in by_policy.items()
-        if m.get("deployable")
-    }
+    deployable = _deployable(per_run)
     out = {}
     for agent, by_policy in acc.items():
         runs = len(by_policy.get("agent", []))
