@@ -106,22 +106,31 @@ def fake_evaluation(
     """An evaluation folder of agent ``a5`` with the given fused-accuracy curves per policy
     (``extra``: more of a policy's metrics.json)."""
     from nbv.io import atomic_write_json
-    from nbv.results import EvalSummary
     from nbv.run import RunLayout
 
     files = RunLayout(run).evaluation("a5")
     for policy, curve in curves.items():
         metrics = {"accuracy_vs_actions": {"fused": curve}, **(extra or {}).get(policy, {})}
         atomic_write_json(files.metrics(policy), metrics)
-    EvalSummary(
-        agent="a5",
-        preset="tiny",
-        mode="robot",
-        classifier="robot_pre",
-        observation="deployable",
-        episodes_per_object=1,
+    eval_summary(
+        {p: policy_headline(accuracy_fused_vs_actions=c) for p, c in curves.items()},
         steps=len(next(iter(curves.values()))) - 1,
-        greedy_candidates=2,
-        policies={p: policy_headline(accuracy_fused_vs_actions=c) for p, c in curves.items()},
-        agent_minus_policy_fused={},
     ).to_json(files.summary)
+
+
+def eval_summary(policies: dict[str, dict], steps: int, **fields: Any) -> Any:
+    """A hand-made robot-mode ``results.EvalSummary`` of agent ``a5`` (``fields`` on top) with
+    these policies' headlines (:func:`policy_headline`)."""
+    from nbv.results import EvalSummary
+
+    base: dict[str, Any] = {
+        "agent": "a5",
+        "preset": "tiny",
+        "mode": "robot",
+        "classifier": "robot_pre",
+        "observation": "deployable",
+        "episodes_per_object": 1,
+        "greedy_candidates": 2,
+        "agent_minus_policy_fused": {},
+    }
+    return EvalSummary(**{**base, **fields}, steps=steps, policies=policies)

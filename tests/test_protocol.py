@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from conftest import policy_headline
+from conftest import eval_summary, policy_headline
 from nbv.classifier.metrics import confidence_difference, fuse_probabilities
 from nbv.config import load_config
 from nbv.env import NextBestViewEnv
@@ -291,8 +291,6 @@ def test_evaluation_starts_are_disjoint_from_validation_and_training_starts(tmp_
 def _summary(
     by_k: dict[str, list[tuple[float, float, float]]], random: tuple[float, ...] = (0.55, 0.6, 0.6)
 ) -> object:
-    from nbv.results import EvalSummary
-
     def h(final: float, deployable: bool, curve: list[float]) -> dict:
         return policy_headline(
             deployable=deployable,
@@ -303,15 +301,9 @@ def _summary(
             ik_checks_per_episode=4.0,
         )
 
-    return EvalSummary(
+    return eval_summary(
         agent="agent5-deployable",
-        preset="tiny",
-        mode="robot",
-        classifier="robot_pre",
-        observation="deployable",
-        episodes_per_object=1,
         steps=3,
-        greedy_candidates=2,
         policies={
             "agent": h(0.8, True, [0.5, 0.7, 0.75, 0.8]),
             "random": h(random[-1], True, [0.5, *random]),
@@ -320,7 +312,6 @@ def _summary(
             "greedy_fused": h(0.9, False, [0.5, 0.8, 0.9, 0.9]),  # uses the simulator
             "oracle": h(1.0, False, [0.5, 1.0, 1.0, 1.0]),
         },
-        agent_minus_policy_fused={},
         agent_minus_policy_fused_by_k={
             p: [{"difference": d, "ci95": [lo, hi]} for d, lo, hi in v] for p, v in by_k.items()
         },

@@ -70,11 +70,13 @@ def main() -> int:
     if args.order and sorted(args.order.split(",")) != sorted(KINDS):
         ap.error(f"--order: invalid value {args.order!r} (allowed: {', '.join(KINDS)}, each once)")
     from nbv.config import load_config
+    from nbv.run import RunLayout
+    from nbv.stages import read_times
     from nbv.study import study_tasks
 
     out = {}
     for run in args.runs:
-        seconds = json.loads((run / "timings.json").read_text())
+        seconds = read_times(RunLayout(run).timings)
         tasks = study_tasks(load_config(run / "config.yaml"))
         first = seconds.get("dataset", 0.0)
 
@@ -91,9 +93,9 @@ def main() -> int:
         if args.order:
             order = in_order(tasks, tuple(args.order.split(",")))
             out[str(run)]["order_s"] = replay(order, seconds, args.jobs)
-        wall = run / "wall_time.json"
-        if wall.exists():
-            out[str(run)]["recorded_wall_s"] = json.loads(wall.read_text())
+        wall = read_times(RunLayout(run).wall_time, "wall time")
+        if wall:
+            out[str(run)]["recorded_wall_s"] = wall
     print(json.dumps(out, indent=1))
     return 0
 

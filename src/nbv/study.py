@@ -13,7 +13,7 @@ from typing import Any, Literal
 from nbv.config import ExperimentConfig
 from nbv.paper import MODEL_LABELS
 from nbv.run import RunLayout
-from nbv.stages import log, record_time
+from nbv.stages import log, read_times, record_time
 from nbv.stages.agents import agent_config, train_agent
 from nbv.stages.classifiers import MODEL_TRAIN_SET, evaluate_classifiers, train_model
 from nbv.stages.evaluation import (
@@ -206,14 +206,14 @@ def reproduce(cfg: ExperimentConfig, run: Path, jobs: int = 1) -> tuple[Path, Pa
     where it stopped, so the same command after a crash finishes the study. With ``jobs`` > 1
     the stages that do not depend on each other run at once (:func:`run_tasks`)."""
     t0 = time.perf_counter()
-    before = _stage_times(run)
+    before = read_times(RunLayout(run).timings)
     log(f"[reproduce] preset {cfg.name}: image sets")
     generate_dataset(cfg, run)
     run_tasks(cfg, run, study_tasks(cfg), jobs)
     seconds = time.perf_counter() - t0
     # each stage adds its seconds only when it did work: a call that found the study done
     # (e.g. a later `nbv sweep` passing a finished seed) leaves the study's time as it was
-    worked = _stage_times(run) != before
+    worked = read_times(RunLayout(run).timings) != before
     if worked:
         record_time(run, f"reproduce_jobs{jobs}", seconds, RunLayout(run).wall_time)
     from nbv.evaluate.report import write_report
@@ -222,14 +222,6 @@ def reproduce(cfg: ExperimentConfig, run: Path, jobs: int = 1) -> tuple[Path, Pa
     done = "" if worked else "; every stage was done already, the study's time is unchanged"
     log(f"[reproduce] done in {seconds:.0f} s (this call, jobs {jobs}){done}")
     return paths
-
-
-def _stage_times(run: Path) -> dict[str, Any]:
-    """``timings.json`` as it is now ({} before the first stage)."""
-    from nbv.io import read_json
-
-    path = RunLayout(run).timings
-    return read_json(path, "stage timings") if path.exists() else {}
 
 
 def seed_run(runs: Path, seed: int) -> Path:

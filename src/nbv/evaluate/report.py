@@ -240,15 +240,11 @@ def seed_curves(runs: list[Path]) -> dict[str, dict[str, SeedCurve]]:
             cs = by_policy[p]
             if (agent, p) not in deployable or len(cs) != n:
                 continue
-            steps = min(len(c) for c in cs)
-            cis = [_t_interval([c[k] for c in cs]) for k in range(steps)]
-            mean = [float(np.mean([c[k] for c in cs])) for k in range(steps)]
-            if n > 1:  # every kept policy has n >= 2 curves: an interval at every k
-                lo = [ci[1] for ci in cis if ci is not None]
-                hi = [ci[2] for ci in cis if ci is not None]
-                out[agent][p] = (mean, lo, hi, n)
-            else:
-                out[agent][p] = (mean, None, None, n)
+            after = [[c[k] for c in cs] for k in range(min(len(c) for c in cs))]
+            mean = [float(np.mean(v)) for v in after]
+            cis = [ci for v in after if (ci := _t_interval(v)) is not None]  # none with 1 run
+            lo, hi = ([ci[1] for ci in cis], [ci[2] for ci in cis]) if cis else (None, None)
+            out[agent][p] = (mean, lo, hi, n)
     return out
 
 

@@ -20,6 +20,7 @@ from nbv.io import read_json
 from nbv.paper import MODEL_LABELS
 from nbv.results import ClassifierAccuracy
 from nbv.run import RunLayout, first_difference, open_run
+from nbv.stages import read_times
 
 
 def _study_key(cfg: ExperimentConfig) -> str:
@@ -118,8 +119,7 @@ def _times(group: list[tuple[Path, ExperimentConfig]]) -> list[str]:
     rows = []
     for run, cfg in group:
         layout = RunLayout(run)
-        stages = read_json(layout.timings, "stage timings") if layout.timings.exists() else {}
-        walls = read_json(layout.wall_time, "wall time") if layout.wall_time.exists() else {}
+        stages, walls = read_times(layout.timings), read_times(layout.wall_time, "wall time")
         wall = ", ".join(
             f"{float(v) / 60:.1f} min with --jobs {k.removeprefix('reproduce_jobs')}"
             for k, v in walls.items()
@@ -158,19 +158,24 @@ def _figure(group: list[tuple[Path, ExperimentConfig]], path: Path, title: str) 
     return True
 
 
-def study_section(
-    group: list[tuple[Path, ExperimentConfig]], figure: tuple[Path, str] | None = None
-) -> list[str]:
-    """One study's section; with ``figure`` (the file to write, the link to it from the
-    document) its agents' curves over the seeds as a figure too."""
-    from nbv.evaluate.report import seed_table
-
+def _title(group: list[tuple[Path, ExperimentConfig]]) -> str:
+    """A study's title: its preset (as it was, where it differs from the preset now) and seeds."""
     cfg = group[0][1]
     seeds = ("seeds " if len(group) > 1 else "seed ") + ", ".join(str(c.seed) for _, c in group)
     unlike = _unlike_now(cfg)  # a study is one config but its seed: the first run says it
-    study = f"The {cfg.name} preset" + (f" as it was ({unlike})" if unlike else "")
+    return f"The {cfg.name} preset" + (f" as it was ({unlike})" if unlike else "") + f", {seeds}"
+
+
+def study_section(
+    group: list[tuple[Path, ExperimentConfig]], figure: str | None = None
+) -> list[str]:
+    """One study's section; with ``figure`` (the link from the document to the study's figure,
+    :func:`_figure`) that figure too."""
+    from nbv.evaluate.report import seed_table
+
+    title = _title(group)
     lines = [
-        f"## {study}, {seeds}",
+        f"## {title}",
         "",
         "| seed | run folder | the preset as it is now | made by nbv at commit | machine | date |",
         "|---|---|---|---|---|---|",
@@ -180,10 +185,10 @@ def study_section(
         lines.append(f"| {c.seed} | `{run}` | {_as_now(c)} | {commit} | {machine} | {date} |")
     lines += ["", "### Classifiers", "", *_classifiers(group)]
     lines += ["### Agents and baselines (robot and objects mode, label-free decisions)", ""]
-    if figure and _figure(group, figure[0], f"{study}, {seeds}: fused accuracy after k actions"):
+    if figure:
         lines += [
-            f"![{study}, {seeds}: each deployable agent and its label-free baselines, fused "
-            f"accuracy after k actions]({figure[1]})",
+            f"![{title}: each deployable agent and its label-free baselines, fused accuracy "
+            f"after k actions]({figure})",
             "",
             "The figure: each policy's mean over the seeds; shaded, the agent's 95 % "
             "t-interval over the seeds (none with one seed; drawn within 0-100 %).",
@@ -216,14 +221,14 @@ def results_markdown(
     ]
     linked = set()  # the figures this document shows
     for i, group in enumerate(studies(runs), start=1):
-        figure = None
+        link = None
         if figures is not None:
             name = f"{prefix}-{i}-{_slug(group[0][1].name)}.png"
-            figure = (figures / name, f"{figures.name}/{name}")
-        section = study_section(group, figure)
-        if figure and any(f"]({figure[1]})" in line for line in section):
-            linked.add(figure[0].name)
-        lines += section
+            title = f"{_title(group)}: fused accuracy after k actions"
+            if _figure(group, figures / name, title):
+                link = f"{figures.name}/{name}"
+                linked.add(name)
+        lines += study_section(group, link)
     if figures is not None and figures.is_dir():
         for stale in figures.glob(f"{prefix}-*.png"):
             if stale.name not in linked:

@@ -20,16 +20,24 @@ def log(msg: str) -> None:
     print(msg, flush=True)
 
 
+def read_times(path: Path, what: str = "stage timings") -> dict[str, Any]:
+    """The seconds recorded in ``path`` (``timings.json`` or ``wall_time.json``; {} before the
+    first): a damaged file is a one-line error naming it."""
+    from nbv.io import read_json
+
+    return read_json(path, what) if path.exists() else {}
+
+
 def record_time(run: Path, stage: str, seconds: float, path: Path | None = None) -> None:
     """Add this call's wall time to ``timings.json`` (or ``path``), summed over resumed calls;
     a stage calls it only when it did work (a call that finds it done adds nothing).
     Stages that run at once (``nbv reproduce --jobs``) update it under a lock."""
-    from nbv.io import exclusive, read_json
+    from nbv.io import exclusive
 
     layout = RunLayout(run)
     path = path or layout.timings
     with exclusive(layout.timings_lock):
-        data: dict[str, Any] = read_json(path, "stage timings") if path.exists() else {}
+        data = read_times(path)
         data[stage] = round(float(data.get(stage, 0.0)) + seconds, 2)
         atomic_write_json(path, data)
         if path == layout.timings:  # what made this stage's results (the last call's)
