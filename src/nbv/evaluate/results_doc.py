@@ -20,7 +20,6 @@ from nbv.io import read_json
 from nbv.paper import MODEL_LABELS
 from nbv.results import ClassifierAccuracy
 from nbv.run import RunLayout, first_difference, open_run
-from nbv.stages import read_times
 
 
 def _study_key(cfg: ExperimentConfig) -> str:
@@ -119,7 +118,8 @@ def _times(group: list[tuple[Path, ExperimentConfig]]) -> list[str]:
     rows = []
     for run, cfg in group:
         layout = RunLayout(run)
-        stages, walls = read_times(layout.timings), read_times(layout.wall_time, "wall time")
+        stages = read_json(layout.timings, "stage timings") if layout.timings.exists() else {}
+        walls = read_json(layout.wall_time, "wall time") if layout.wall_time.exists() else {}
         wall = ", ".join(
             f"{float(v) / 60:.1f} min with --jobs {k.removeprefix('reproduce_jobs')}"
             for k, v in walls.items()
