@@ -93,6 +93,72 @@ def test_each_study_with_evaluations_gets_a_figure_of_its_curves_over_the_seeds(
     assert "](results/OTHER-study-1-tiny.png)" in other.read_text()
 
 
+def test_a_run_folders_digest_makes_the_same_document_where_the_folder_is_gone(
+    tiny_run: Path, tmp_path: Path, capsys
+):
+    import re
+    import shutil
+
+    from nbv.cli import main
+    from nbv.evaluate.results_doc import digest_name
+    from nbv.results import ClassifierAccuracy
+    from nbv.run import RunLayout
+    from nbv.stages import record_time
+
+    runs = []
+    for seed, rand in enumerate(([0.5, 0.6, 0.7], [0.5, 0.7, 0.7])):
+        run, _ = tiny_copy(tiny_run, tmp_path / f"s{seed}", [f"seed={seed}"], parts=("images",))
+        curves = {"agent": [0.5, 0.8, 0.9], "random": rand, "oracle": [0.5, 1.0, 1.0]}
+        extra = {
+            p: {
+                "deployable": p != "oracle",
+                "refused_actions": 0.1 * seed,
+                "new_views_per_episode": 2.0,
+            }
+            for p in curves
+        }
+        fake_evaluation(run, curves, extra)
+        record_time(run, "dataset", 60.0 + seed)
+        accuracy = {"accuracy": 70.0 + seed / 3, "per_class": [], "n_test": 9, "paper": 68.39}
+        ClassifierAccuracy(
+            preset="tiny", image_size_px=32, width=0.5, models={"objects": {"objects": accuracy}}
+        ).to_json(RunLayout(run).accuracy_json)
+        runs.append(run)
+    other, _ = tiny_copy(tiny_run, tmp_path / "other", ["eval.steps=2"], parts=())
+    runs.append(other)  # a second study, without provenance, times or evaluations
+
+    out = tmp_path / "docs" / "RESULTS.md"
+    assert main(["results", "--runs", *map(str, runs), "--out", str(out)]) == 0
+    from_folders = out.read_text()
+    figure = out.parent / "results" / "RESULTS-study-1-tiny.png"
+    drawn = figure.read_bytes()
+    digests = sorted((out.parent / "results" / "digests").glob("*.json"))
+    assert len(digests) == 3 and all(len(d.read_bytes()) < 50_000 for d in digests)
+
+    for run in runs:  # the folders are gone: their digests make the same document
+        shutil.rmtree(run)
+    named = [out.parent / "results" / "digests" / digest_name(str(r)) for r in runs]
+    assert set(named) == set(digests)
+    figure.unlink()
+    assert main(["results", "--runs", *map(str, named), "--out", str(out)]) == 0
+    text = out.read_text()
+    note = text.split("\n\n")[2]
+    assert note.startswith("Runs given as digests (`.json`) were read from them")
+    assert text.replace(note + "\n\n", "").split("\n", 3)[3] == from_folders.split("\n", 3)[3]
+    assert "| 1 | 1.0 | - |" in text and "70.3" in text  # seed 1's times and classifier
+    assert "Refused actions (% of the actions)" in text
+    assert figure.read_bytes() == drawn
+
+    damaged = tmp_path / "damaged.json"
+    damaged.write_text(named[0].read_text().replace('"digest": 1', '"digest": 99'))
+    before = out.read_bytes()
+    assert main(["results", "--runs", str(damaged), "--out", str(out)]) == 2
+    assert re.search(r"run digest .*damaged.json.* is damaged", capsys.readouterr().err)
+    assert main(["results", "--runs", str(tmp_path), "--out", str(out)]) == 2
+    assert "neither an nbv run folder" in capsys.readouterr().err
+    assert out.read_bytes() == before  # nothing written on bad input
+
+
 def test_the_results_document_in_docs_is_the_commands_output():
     text = (Path(__file__).resolve().parents[1] / "docs" / "RESULTS.md").read_text()
     first = text.split("\n## ", 1)[0]

@@ -266,9 +266,10 @@ def cmd_results(args: argparse.Namespace) -> None:
 
     command = "nbv results --runs " + " ".join(args.runs) + f" --out {args.out}"
     figures, prefix = Path(args.out).parent / "results", f"{Path(args.out).stem}-study"
-    text = results_markdown([Path(r) for r in args.runs], command, figures, prefix)
+    digests = figures / "digests"
+    text = results_markdown([Path(r) for r in args.runs], command, figures, prefix, digests)
     atomic_write_text(args.out, text)
-    print(f"wrote {args.out} (figures: {figures})")
+    print(f"wrote {args.out} (figures: {figures}; the run folders' digests: {digests})")
 
 
 def cmd_reproduce(args: argparse.Namespace) -> None:
@@ -550,14 +551,17 @@ COMMANDS: tuple[Command, ...] = (
     Command(
         "results",
         cmd_results,
-        "write a results document (docs/RESULTS.md) from run folders: one section per study",
+        "write a results document (docs/RESULTS.md) from run folders or their digests: one "
+        "section per study",
         (
             arg(
                 "--runs",
                 nargs="+",
                 required=True,
                 metavar="RUN",
-                help="run folders; those that differ only in their seed are one study",
+                help="run folders, or their digests (the .json files it writes into "
+                "results/digests/ beside --out: what it read of each run folder); those that "
+                "differ only in their seed are one study",
             ),
             arg("--out", required=True, help="the Markdown file to write"),
         ),

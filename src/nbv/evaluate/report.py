@@ -99,28 +99,32 @@ _SEED_KEYS = ("refused_actions", "new_views_per_episode")
 _PerRun = list[dict[str, dict[str, dict[str, Any]]]]
 
 
+def run_evaluations(run: Path) -> dict[str, dict[str, dict[str, Any]]]:
+    """What the across-seed tables read of one run: agent -> policy -> its accuracy curves by
+    decision rule (after k = 0..T actions), whether it is label-free (``deployable``) and the
+    :data:`_SEED_KEYS` it has, each evaluation's metrics read once (a run digest keeps this:
+    :class:`nbv.evaluate.results_doc.RunDigest`)."""
+    by_agent: dict[str, dict[str, dict[str, Any]]] = {}
+    for files in RunLayout(run).all_evaluations():
+        if not files.summary.exists():
+            continue
+        s = EvalSummary.load(files.summary)
+        for policy in s.policies:
+            path = files.metrics(policy_folder(s.protocol, policy))
+            if path.exists():
+                m = load_policy_metrics(path)
+                kept = {k: m[k] for k in _SEED_KEYS if k in m}
+                by_agent.setdefault(s.agent, {})[policy] = {
+                    **kept,
+                    "deployable": bool(m.get("deployable", False)),
+                    "curves": m["accuracy_vs_actions"],
+                }
+    return by_agent
+
+
 def _seed_metrics(runs: list[Path]) -> _PerRun:
-    """Per run: agent -> policy -> its accuracy curves by decision rule (after k = 0..T
-    actions) and the :data:`_SEED_KEYS` it has, each evaluation's metrics read once."""
-    out: _PerRun = []
-    for r in runs:
-        by_agent: dict[str, dict[str, dict[str, Any]]] = {}
-        for files in RunLayout(r).all_evaluations():
-            if not files.summary.exists():
-                continue
-            s = EvalSummary.load(files.summary)
-            for policy in s.policies:
-                path = files.metrics(policy_folder(s.protocol, policy))
-                if path.exists():
-                    m = load_policy_metrics(path)
-                    kept = {k: m[k] for k in _SEED_KEYS if k in m}
-                    by_agent.setdefault(s.agent, {})[policy] = {
-                        **kept,
-                        "deployable": bool(m.get("deployable", False)),
-                        "curves": m["accuracy_vs_actions"],
-                    }
-        out.append(by_agent)
-    return out
+    """:func:`run_evaluations` of each run."""
+    return [run_evaluations(r) for r in runs]
 
 
 def _curves(per_run: _PerRun, rule: str) -> list[dict[str, dict[str, list[float]]]]:
@@ -226,7 +230,11 @@ def seed_curves(runs: list[Path]) -> dict[str, dict[str, SeedCurve]]:
     """deployable agent -> the agent and its label-free baselines (those every run of the agent
     has) -> the fused accuracy after k actions over the runs (:data:`SeedCurve`): what the
     seed tables give at a few k, for a figure."""
-    per_run = _seed_metrics(runs)
+    return seed_curves_of(_seed_metrics(runs))
+
+
+def seed_curves_of(per_run: _PerRun) -> dict[str, dict[str, SeedCurve]]:
+    """:func:`seed_curves` of the runs' :func:`run_evaluations`."""
     acc = _across_runs(_curves(per_run, "fused"))
     deployable = _deployable(per_run)
     out: dict[str, dict[str, SeedCurve]] = {}
@@ -254,7 +262,11 @@ def seed_table(runs: list[Path]) -> list[str]:
     actions and new views per episode, and each agent minus every other policy of its
     evaluation (fused), paired on each run's start poses; each seed's value, the mean and a
     95 % t-interval over the runs."""
-    per_run = _seed_metrics(runs)
+    return seed_table_of(_seed_metrics(runs))
+
+
+def seed_table_of(per_run: _PerRun) -> list[str]:
+    """:func:`seed_table` of the runs' :func:`run_evaluations`."""
     fused = _curves(per_run, "fused")
     acc = _across_runs(fused)
     if not acc:
@@ -263,8 +275,8 @@ def seed_table(runs: list[Path]) -> list[str]:
     head = " | ".join(f"k = {k}" for k in ks)
     rule = "|".join("---" for _ in ks)
     over = (
-        f"over {len(runs)} runs (seeds): mean [95 % t-interval over the runs]"
-        if len(runs) > 1
+        f"over {len(per_run)} runs (seeds): mean [95 % t-interval over the runs]"
+        if len(per_run) > 1
         else "from one run (one seed: no interval over seeds)"
     )
     lines = [

@@ -3,39 +3,161 @@
 config is the preset as it is now), the classifiers beside the paper's Table I, the agents
 against the strongest label-free baseline over the seeds, and the time per seed. Nothing in it
 is typed by hand: to change a number, change the runs and run the command again.
+
+What the document reads of a run is small (its config, provenance, classifier accuracies,
+stage times and each policy's accuracy curves), so ``nbv results`` also writes it as one
+:class:`RunDigest` per run folder, which ``--runs`` takes in the folder's place: a study's
+seeds made on different machines, or whose run folders (gigabytes of images and checkpoints)
+are gone, still make their document, byte for byte the one their folders made.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import datetime
+import json
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
 from nbv import paper
-from nbv.config import ExperimentConfig, load_config, to_dict
-from nbv.errors import ConfigError
-from nbv.io import read_json
+from nbv.config import ExperimentConfig, from_dict, load_config, to_dict, validate, with_added_keys
+from nbv.errors import ConfigError, DataError
+from nbv.io import JsonRecord, read_json
 from nbv.paper import MODEL_LABELS
 from nbv.results import ClassifierAccuracy
 from nbv.run import RunLayout, first_difference, open_run
 
 
-def _study_key(cfg: ExperimentConfig) -> str:
-    import json
+@dataclass(frozen=True, kw_only=True)
+class RunDigest(JsonRecord):
+    """What a results document reads of one run folder, as one JSON file of a few tens of kB
+    (``nbv results`` writes it; ``--runs`` takes it in the folder's place)."""
 
+    WHAT: ClassVar[str] = "run digest"
+    #: this file format's version
+    FORMAT: ClassVar[int] = 1
+
+    digest: int
+    #: the run folder it was read from, as given to ``nbv results``
+    run: str
+    #: the run's config.yaml as a nested dict
+    config: dict[str, Any]
+    #: provenance.json: stage -> what made it (empty: made before provenance.json)
+    provenance: dict[str, dict[str, Any]]
+    #: model -> test set -> accuracy % (classifiers/accuracy.json; empty: none evaluated)
+    classifiers: dict[str, dict[str, float]]
+    #: timings.json (stage -> seconds) and wall_time.json (reproduce_jobsN -> seconds)
+    timings: dict[str, float]
+    wall_time: dict[str, float]
+    #: agent -> policy -> accuracy curves, deployable, ... (report.run_evaluations)
+    evaluations: dict[str, dict[str, dict[str, Any]]]
+
+    @classmethod
+    def check(cls, data: dict[str, Any]) -> bool:
+        def curves_ok(m: Any) -> bool:
+            return (
+                isinstance(m, dict)
+                and isinstance(m.get("curves"), dict)
+                and all(
+                    isinstance(c, list) and all(isinstance(v, (int, float)) for v in c)
+                    for c in m["curves"].values()
+                )
+            )
+
+        evals = data.get("evaluations")
+        return (
+            data.get("digest") == cls.FORMAT
+            and isinstance(data.get("run"), str)
+            and all(isinstance(data.get(k), dict) for k in cls._MAPPINGS)
+            and isinstance(evals, dict)
+            and all(
+                isinstance(by_policy, dict) and all(curves_ok(m) for m in by_policy.values())
+                for by_policy in evals.values()
+            )
+        )
+
+    _MAPPINGS: ClassVar[tuple[str, ...]] = (
+        "config", "provenance", "classifiers", "timings", "wall_time", "evaluations"
+    )  # fmt: skip
+
+    @classmethod
+    def of_run(cls, run: Path) -> RunDigest:
+        """The digest of the run folder ``run``."""
+        from nbv.evaluate.report import run_evaluations
+
+        layout = RunLayout(run)
+
+        def maybe(path: Path, what: str) -> Any:
+            return read_json(path, what) if path.exists() else {}
+
+        classifiers = {}
+        if layout.accuracy_json.exists():
+            rec = ClassifierAccuracy.load(layout.accuracy_json)
+            classifiers = {
+                m: {s: float(v["accuracy"]) for s, v in sets.items()}
+                for m, sets in rec.models.items()
+            }
+        return cls(
+            digest=cls.FORMAT,
+            run=str(run),
+            config=to_dict(open_run(run)[1]),
+            provenance=maybe(layout.provenance, "provenance"),
+            classifiers=classifiers,
+            timings={k: float(v) for k, v in maybe(layout.timings, "stage timings").items()},
+            wall_time={k: float(v) for k, v in maybe(layout.wall_time, "wall time").items()},
+            evaluations=run_evaluations(run),
+        )
+
+    def experiment(self, where: Path | str) -> ExperimentConfig:
+        """The run's config, checked as a stored one (keys added since: as its version meant)."""
+        try:
+            cfg = from_dict(ExperimentConfig, with_added_keys(self.config))
+            validate(cfg)
+        except ConfigError as exc:
+            raise DataError(f"run digest {str(where)!r}: its config is not valid ({exc})") from None
+        return cfg
+
+    def save(self, path: Path) -> None:
+        from nbv.io import atomic_write_text
+
+        text = json.dumps(dataclasses.asdict(self), indent=1, sort_keys=True, default=str)
+        atomic_write_text(path, text + "\n")
+
+
+def read_run(path: Path) -> RunDigest:
+    """``--runs``' one entry: a run folder (read into its digest) or a digest file."""
+    if path.is_dir() and RunLayout(path).config.exists():
+        return RunDigest.of_run(path)
+    if path.is_file() and path.suffix == ".json":
+        return RunDigest.load(path, "write it again with `nbv results` from its run folder")
+    raise ConfigError(
+        f"--runs: {str(path)!r} is neither an nbv run folder (with a config.yaml) nor a run "
+        "digest (a .json file `nbv results` wrote)"
+    )
+
+
+def digest_name(run: str) -> str:
+    """The file name of a run folder's digest: its path as given, made one file name."""
+    return f"{_slug(run.strip('/'))}.json"
+
+
+#: a study's runs: each run's digest and config
+_Study = list[tuple[RunDigest, ExperimentConfig]]
+
+
+def _study_key(cfg: ExperimentConfig) -> str:
     return json.dumps({**to_dict(cfg), "seed": 0}, sort_keys=True, default=str)
 
 
-def studies(runs: list[Path]) -> list[list[tuple[Path, ExperimentConfig]]]:
+def studies(runs: list[RunDigest]) -> list[_Study]:
     """``runs`` grouped into studies (the same config but for the seed), in the order given."""
-    groups: dict[str, list[tuple[Path, ExperimentConfig]]] = {}
-    for run in runs:
-        if not RunLayout(run).config.exists():
-            raise ConfigError(f"--runs: {str(run)!r} is not an nbv run folder (no config.yaml)")
-        cfg = open_run(run)[1]
-        groups.setdefault(_study_key(cfg), []).append((run, cfg))
+    groups: dict[str, _Study] = {}
+    for d in runs:
+        cfg = d.experiment(d.run)
+        groups.setdefault(_study_key(cfg), []).append((d, cfg))
     return list(groups.values())
 
 
@@ -55,12 +177,11 @@ def _as_now(cfg: ExperimentConfig) -> str:
     return "yes" if diff is None else f"no ({diff})"
 
 
-def _made_by(run: Path) -> tuple[str, str, str]:
-    """(commits, machines, dates) of a run's stages from ``provenance.json``."""
-    path = RunLayout(run).provenance
-    if not path.exists():
+def _made_by(d: RunDigest) -> tuple[str, str, str]:
+    """(commits, machines, dates) of a run's stages from its ``provenance.json``."""
+    made = d.provenance
+    if not made:
         return "not recorded (made before provenance.json)", "-", "-"
-    made: dict[str, dict[str, Any]] = read_json(path, "provenance")
     commits = sorted(
         {
             f"{(m.get('commit') or 'no git')[:10]}{' (modified)' if m.get('dirty') else ''}"
@@ -79,23 +200,15 @@ def _made_by(run: Path) -> tuple[str, str, str]:
     return ", ".join(commits), "; ".join(machines), when
 
 
-def _classifiers(group: list[tuple[Path, ExperimentConfig]]) -> list[str]:
-    records = [
-        ClassifierAccuracy.load(RunLayout(r).accuracy_json)
-        for r, _ in group
-        if RunLayout(r).accuracy_json.exists()
-    ]
+def _classifiers(group: _Study) -> list[str]:
+    records = [d.classifiers for d, _ in group if d.classifiers]
     if not records:
         return ["No classifier evaluated in these runs.", ""]
-    seeds = [c.seed for r, c in group if RunLayout(r).accuracy_json.exists()]
+    seeds = [c.seed for d, c in group if d.classifiers]
     rows = []
     for model, label in MODEL_LABELS.items():
         for test_set in ("objects", "robot"):
-            values = [
-                rec.models[model][test_set]["accuracy"]
-                for rec in records
-                if test_set in rec.models.get(model, {})
-            ]
+            values = [rec[model][test_set] for rec in records if test_set in rec.get(model, {})]
             if len(values) != len(records):
                 continue
             rows.append(
@@ -114,17 +227,14 @@ def _classifiers(group: list[tuple[Path, ExperimentConfig]]) -> list[str]:
     ]
 
 
-def _times(group: list[tuple[Path, ExperimentConfig]]) -> list[str]:
+def _times(group: _Study) -> list[str]:
     rows = []
-    for run, cfg in group:
-        layout = RunLayout(run)
-        stages = read_json(layout.timings, "stage timings") if layout.timings.exists() else {}
-        walls = read_json(layout.wall_time, "wall time") if layout.wall_time.exists() else {}
+    for d, cfg in group:
         wall = ", ".join(
             f"{float(v) / 60:.1f} min with --jobs {k.removeprefix('reproduce_jobs')}"
-            for k, v in walls.items()
+            for k, v in d.wall_time.items()
         )
-        total = sum(float(v) for v in stages.values())
+        total = sum(float(v) for v in d.timings.values())
         rows.append(f"| {cfg.seed} | {total / 60:.1f} | {wall or '-'} |")
     return [
         "Time per seed: the stages' wall times summed (min; what one job would take), and "
@@ -145,20 +255,20 @@ def _slug(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]+", "-", name).strip("-") or "study"
 
 
-def _figure(group: list[tuple[Path, ExperimentConfig]], path: Path, title: str) -> bool:
+def _figure(group: _Study, path: Path, title: str) -> bool:
     """The study's deployable agents and their label-free baselines after k actions, over the
     seeds, as a figure at ``path``; False (nothing written) if no run has an evaluation."""
     from nbv.evaluate.plots import seed_accuracy_curves
-    from nbv.evaluate.report import seed_curves
+    from nbv.evaluate.report import seed_curves_of
 
-    curves = {a: c for a, c in seed_curves([r for r, _ in group]).items() if c}
+    curves = {a: c for a, c in seed_curves_of([d.evaluations for d, _ in group]).items() if c}
     if not curves:
         return False
     seed_accuracy_curves(curves, path, title)
     return True
 
 
-def _title(group: list[tuple[Path, ExperimentConfig]]) -> str:
+def _title(group: _Study) -> str:
     """A study's title: its preset (as it was, where it differs from the preset now) and seeds."""
     cfg = group[0][1]
     seeds = ("seeds " if len(group) > 1 else "seed ") + ", ".join(str(c.seed) for _, c in group)
@@ -166,12 +276,10 @@ def _title(group: list[tuple[Path, ExperimentConfig]]) -> str:
     return f"The {cfg.name} preset" + (f" as it was ({unlike})" if unlike else "") + f", {seeds}"
 
 
-def study_section(
-    group: list[tuple[Path, ExperimentConfig]], figure: str | None = None
-) -> list[str]:
+def study_section(group: _Study, figure: str | None = None) -> list[str]:
     """One study's section; with ``figure`` (the link from the document to the study's figure,
     :func:`_figure`) that figure too."""
-    from nbv.evaluate.report import seed_table
+    from nbv.evaluate.report import seed_table_of
 
     title = _title(group)
     lines = [
@@ -180,9 +288,9 @@ def study_section(
         "| seed | run folder | the preset as it is now | made by nbv at commit | machine | date |",
         "|---|---|---|---|---|---|",
     ]
-    for run, c in group:
-        commit, machine, date = _made_by(run)
-        lines.append(f"| {c.seed} | `{run}` | {_as_now(c)} | {commit} | {machine} | {date} |")
+    for d, c in group:
+        commit, machine, date = _made_by(d)
+        lines.append(f"| {c.seed} | `{d.run}` | {_as_now(c)} | {commit} | {machine} | {date} |")
     lines += ["", "### Classifiers", "", *_classifiers(group)]
     lines += ["### Agents and baselines (robot and objects mode, label-free decisions)", ""]
     if figure:
@@ -194,19 +302,30 @@ def study_section(
             "t-interval over the seeds (none with one seed; drawn within 0-100 %).",
             "",
         ]
-    lines += seed_table([r for r, _ in group])
+    lines += seed_table_of([d.evaluations for d, _ in group])
     lines += ["### Time", "", *_times(group)]
     return lines
 
 
 def results_markdown(
-    runs: list[Path], command: str, figures: Path | None = None, prefix: str = "study"
+    runs: list[Path],
+    command: str,
+    figures: Path | None = None,
+    prefix: str = "study",
+    digests: Path | None = None,
 ) -> str:
     """The document: a header naming the command that made it, then one section per study.
-    ``figures``: a folder beside the document for each study's figure
-    (``<prefix>-<i>-<preset>.png``, linked as ``<folder name>/<file>``; the prefix names the
-    document, so documents sharing the folder keep their own); the figures of this prefix that
-    no study has now are removed."""
+    ``runs``: run folders or their digests (:func:`read_run`). ``figures``: a folder beside the
+    document for each study's figure (``<prefix>-<i>-<preset>.png``, linked as
+    ``<folder name>/<file>``; the prefix names the document, so documents sharing the folder
+    keep their own); the figures of this prefix that no study has now are removed.
+    ``digests``: a folder where each run folder's :class:`RunDigest` is written
+    (:func:`digest_name`), to make the document again where the folder is not."""
+    read = [read_run(r) for r in runs]
+    if digests is not None:
+        for path, d in zip(runs, read, strict=True):
+            if path.is_dir():
+                d.save(digests / digest_name(d.run))
     today = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d")
     lines = [
         "# Results",
@@ -219,8 +338,15 @@ def results_markdown(
         "history of the project's numbers is in CHANGELOG.md and git.",
         "",
     ]
+    if any(not r.is_dir() for r in runs):
+        lines += [
+            "Runs given as digests (`.json`) were read from them, not from their folders: a "
+            "digest is what `nbv results` read of a run folder, written beside the document "
+            "(`results/digests/`), and it makes the same sections as the folder.",
+            "",
+        ]
     linked = set()  # the figures this document shows
-    for i, group in enumerate(studies(runs), start=1):
+    for i, group in enumerate(studies(read), start=1):
         link = None
         if figures is not None:
             name = f"{prefix}-{i}-{_slug(group[0][1].name)}.png"
