@@ -70,8 +70,7 @@ def main() -> int:
     if args.order and sorted(args.order.split(",")) != sorted(KINDS):
         ap.error(f"--order: invalid value {args.order!r} (allowed: {', '.join(KINDS)}, each once)")
     from nbv.config import load_config
-    from nbv.run import RunLayout
-    from nbv.stages import read_times
+    from nbv.run import RunLayout, read_times
     from nbv.study import study_tasks
 
     out = {}

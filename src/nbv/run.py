@@ -32,6 +32,14 @@ from nbv.config import (
 from nbv.errors import ConfigError
 
 
+def read_times(path: Path, what: str = "stage timings") -> dict[str, Any]:
+    """The seconds recorded in ``path`` (``timings.json`` or ``wall_time.json``; {} before the
+    first): a damaged file is a one-line error naming it."""
+    from nbv.io import read_json
+
+    return read_json(path, what) if path.exists() else {}
+
+
 def first_difference(a: Any, b: Any, prefix: str = "") -> str | None:
     if isinstance(a, dict) and isinstance(b, dict):
         for k in sorted(set(a) | set(b)):

@@ -12,8 +12,8 @@ from typing import Any, Literal
 
 from nbv.config import ExperimentConfig
 from nbv.paper import MODEL_LABELS
-from nbv.run import RunLayout
-from nbv.stages import log, read_times, record_time
+from nbv.run import RunLayout, read_times
+from nbv.stages import log, record_time
 from nbv.stages.agents import agent_config, train_agent
 from nbv.stages.classifiers import MODEL_TRAIN_SET, evaluate_classifiers, train_model
 from nbv.stages.evaluation import (

@@ -28,7 +28,7 @@ from nbv.errors import ConfigError, DataError
 from nbv.io import JsonRecord, read_json
 from nbv.paper import MODEL_LABELS
 from nbv.results import ClassifierAccuracy
-from nbv.run import RunLayout, first_difference, open_run
+from nbv.run import RunLayout, first_difference, open_run, read_times
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -89,10 +89,6 @@ class RunDigest(JsonRecord):
         from nbv.evaluate.report import run_evaluations
 
         layout = RunLayout(run)
-
-        def maybe(path: Path, what: str) -> Any:
-            return read_json(path, what) if path.exists() else {}
-
         classifiers = {}
         if layout.accuracy_json.exists():
             rec = ClassifierAccuracy.load(layout.accuracy_json)
@@ -104,10 +100,12 @@ class RunDigest(JsonRecord):
             digest=cls.FORMAT,
             run=str(run),
             config=to_dict(open_run(run)[1]),
-            provenance=maybe(layout.provenance, "provenance"),
+            provenance=read_json(layout.provenance, "provenance")
+            if layout.provenance.exists()
+            else {},
             classifiers=classifiers,
-            timings={k: float(v) for k, v in maybe(layout.timings, "stage timings").items()},
-            wall_time={k: float(v) for k, v in maybe(layout.wall_time, "wall time").items()},
+            timings={k: float(v) for k, v in read_times(layout.timings).items()},
+            wall_time={k: float(v) for k, v in read_times(layout.wall_time, "wall time").items()},
             evaluations=run_evaluations(run),
         )
 

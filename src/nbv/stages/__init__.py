@@ -13,19 +13,11 @@ from typing import Any
 
 from nbv.io import atomic_write_json
 from nbv.machine import provenance
-from nbv.run import RunLayout
+from nbv.run import RunLayout, read_times
 
 
 def log(msg: str) -> None:
     print(msg, flush=True)
-
-
-def read_times(path: Path, what: str = "stage timings") -> dict[str, Any]:
-    """The seconds recorded in ``path`` (``timings.json`` or ``wall_time.json``; {} before the
-    first): a damaged file is a one-line error naming it."""
-    from nbv.io import read_json
-
-    return read_json(path, what) if path.exists() else {}
 
 
 def record_time(run: Path, stage: str, seconds: float, path: Path | None = None) -> None:
