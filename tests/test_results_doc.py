@@ -154,6 +154,11 @@ def test_a_run_folders_digest_makes_the_same_document_where_the_folder_is_gone(
     before = out.read_bytes()
     assert main(["results", "--runs", str(damaged), "--out", str(out)]) == 2
     assert re.search(r"run digest .*damaged.json.* is damaged", capsys.readouterr().err)
+    damaged.write_text(named[0].read_text().replace('"steps": 3', '"steps": -3'))
+    assert main(["results", "--runs", str(damaged), "--out", str(out)]) == 2
+    assert re.search(
+        r"run digest .*damaged.json.*: its config is not valid", capsys.readouterr().err
+    )
     assert main(["results", "--runs", str(tmp_path), "--out", str(out)]) == 2
     assert "neither an nbv run folder" in capsys.readouterr().err
     assert out.read_bytes() == before  # nothing written on bad input

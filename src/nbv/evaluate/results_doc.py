@@ -130,7 +130,9 @@ def read_run(path: Path) -> RunDigest:
     if path.is_dir() and RunLayout(path).config.exists():
         return RunDigest.of_run(path)
     if path.is_file() and path.suffix == ".json":
-        return RunDigest.load(path, "write it again with `nbv results` from its run folder")
+        d = RunDigest.load(path, "write it again with `nbv results` from its run folder")
+        d.experiment(path)  # a config that is not valid names the digest file
+        return d
     raise ConfigError(
         f"--runs: {str(path)!r} is neither an nbv run folder (with a config.yaml) nor a run "
         "digest (a .json file `nbv results` wrote)"
