@@ -63,6 +63,33 @@ def test_an_sbx_model_file_is_plain_arrays_that_load_to_the_same_policy(tmp_path
     assert fresh.num_timesteps == 0
 
 
+@pytest.mark.parametrize("name", ["sb3", "sbx"])
+def test_init_from_starts_the_entropy_coefficient_again_with_either_backend(
+    tmp_path: Path, name: str
+):
+    """agent5 starts from agent4's networks and optimiser states, and with the entropy
+    coefficient at its initial value, as SB3's set_parameters does: the two backends fine-tune
+    alike (SBX's agents kept agent4's coefficient until 2026-12-21)."""
+    pytest.importorskip("sbx" if name == "sbx" else "stable_baselines3")
+
+    def coefficient(m):  # log of the entropy coefficient, and its optimiser's step count
+        if name == "sb3":
+            return float(m.log_ent_coef.item()), int(
+                m.ent_coef_optimizer.state_dict()["state"][0]["step"]
+            )
+        return float(m.ent_coef_state.params["log_ent_coef"]), int(
+            m.ent_coef_state.opt_state[0].count
+        )
+
+    trained = _model(name)
+    trained.learn(60)
+    assert coefficient(trained)[0] != 0.0  # it learnt one (the test can fail)
+    backend.save_model(trained, tmp_path / "best_model.zip")
+    fresh = _model(name)
+    backend.initialise_from(fresh, tmp_path / "best_model.zip", "retrain it")
+    assert coefficient(fresh) == (0.0, coefficient(trained)[1])
+
+
 def test_damaged_or_foreign_sbx_files_are_one_line_errors(tmp_path: Path):
     pytest.importorskip("sbx")
     model = _model()

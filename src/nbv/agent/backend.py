@@ -182,6 +182,8 @@ def _restore(model: Any, data: dict[str, np.ndarray], path: Path, advice: str, f
                 target, traverse_util.unflatten_dict(flat, sep="/")
             )
             if name == "ent_coef":
+                if not full:  # as SB3's set_parameters: its optimiser's state, not its value
+                    state = state.replace(params=target.params)
                 model.ent_coef_state = state
             else:
                 setattr(model.policy, f"{name}_state", state)
@@ -297,7 +299,10 @@ def _load_sb3(
 
 def initialise_from(model: Any, path: Path, advice: str) -> None:
     """``agent.init_from``: the weights and optimiser states of another agent's best model (its
-    step counters and random state are not taken)."""
+    step counters and random state are not taken). The entropy coefficient starts again at its
+    initial value with either backend (its optimiser's state is taken): SB3's
+    ``set_parameters`` does not carry ``log_ent_coef``, and SBX's agents, which until
+    2026-12-21 kept the coefficient agent4 had learnt, now start as SB3's do."""
     backend, written_by = "sbx" if is_sbx(model) else "sb3", file_backend(path)
     if written_by != backend:
         raise DataError(
