@@ -69,7 +69,8 @@ def test_init_from_starts_the_entropy_coefficient_again_with_either_backend(
 ):
     """agent5 starts from agent4's networks and optimiser states, and with the entropy
     coefficient at its initial value, as SB3's set_parameters does: the two backends fine-tune
-    alike (SBX's agents kept agent4's coefficient until 2026-12-21)."""
+    alike (SBX's agents kept agent4's coefficient until 2026-12-21); agent.init_ent_coef=keep
+    takes the learnt value with either."""
     pytest.importorskip("sbx" if name == "sbx" else "stable_baselines3")
 
     def coefficient(m):  # log of the entropy coefficient, and its optimiser's step count
@@ -88,6 +89,9 @@ def test_init_from_starts_the_entropy_coefficient_again_with_either_backend(
     fresh = _model(name)
     backend.initialise_from(fresh, tmp_path / "best_model.zip", "retrain it")
     assert coefficient(fresh) == (0.0, coefficient(trained)[1])
+    kept = _model(name)  # agent.init_ent_coef=keep: the learnt value
+    backend.initialise_from(kept, tmp_path / "best_model.zip", "retrain it", keep_ent_coef=True)
+    assert coefficient(kept) == coefficient(trained)
 
 
 def test_damaged_or_foreign_sbx_files_are_one_line_errors(tmp_path: Path):

@@ -92,6 +92,8 @@ VARIANTS: dict[str, list[str]] = {
     # IK's closest reachable pose (the standard preset's search; at the quick preset the rule
     # was tried on top of the quick search's env, gain+belief+memory+closest)
     "preset+closest": ["env.unreachable=closest"],
+    # the preset's agent5 starting from agent4's learnt entropy coefficient, not from 1.0
+    "preset+keep_ent_coef": ["agent.init_ent_coef=keep"],
     # the preset's env with the sample-efficient variants of SAC (agent.algorithm)
     "tqc": ["agent.algorithm=tqc"],
     "crossq": ["agent.algorithm=crossq"],

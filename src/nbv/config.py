@@ -375,6 +375,12 @@ class AgentConfig:
         'from sb3-contrib: pip install -e ".[contrib]")',
     )
     init_from: str = _f("", "start from this agent's best weights (agent5: agent4)")
+    init_ent_coef: Literal["reset", "keep"] = _f(
+        "reset",
+        "with init_from, the entropy coefficient: reset = start again at its initial value "
+        "(what SB3's set_parameters does; the optimisers' states are taken either way); keep = "
+        "the starting agent's learnt value",
+    )
     val_every_steps: int = _f(paper.SAC.val_every_steps, "validation interval (steps)", lo=1)
     val_episodes_per_object: int = _f(
         paper.SAC.val_episodes_per_object, "validation episodes per object", lo=1, hi=10_000
@@ -563,6 +569,7 @@ ADDED_KEYS: dict[str, Any] = {
     "agent.overlap": None,
     "agent.backend": None,
     "agent.algorithm": None,
+    "agent.init_ent_coef": None,
     "agent.select_by": "cdiff",  # before it, every agent was picked by the per-view C_diff
     "classifier.finetune_lr": None,
     "classifier.finetune_lr_step_epochs": None,

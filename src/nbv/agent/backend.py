@@ -157,8 +157,16 @@ def _read_npz(path: Path, advice: str) -> dict[str, np.ndarray]:
     return data
 
 
-def _restore(model: Any, data: dict[str, np.ndarray], path: Path, advice: str, full: bool) -> None:
-    """Put ``data``'s train states into ``model`` (and with ``full`` its keys and counters)."""
+def _restore(
+    model: Any,
+    data: dict[str, np.ndarray],
+    path: Path,
+    advice: str,
+    full: bool,
+    keep_ent_coef: bool = False,
+) -> None:
+    """Put ``data``'s train states into ``model`` (and with ``full`` its keys and counters;
+    without it, the entropy coefficient's value only with ``keep_ent_coef``)."""
     import jax.numpy as jnp
     from flax import serialization, traverse_util
 
@@ -182,7 +190,7 @@ def _restore(model: Any, data: dict[str, np.ndarray], path: Path, advice: str, f
                 target, traverse_util.unflatten_dict(flat, sep="/")
             )
             if name == "ent_coef":
-                if not full:  # as SB3's set_parameters: its optimiser's state, not its value
+                if not (full or keep_ent_coef):  # as SB3's set_parameters: not its value
                     state = state.replace(params=target.params)
                 model.ent_coef_state = state
             else:
@@ -297,12 +305,13 @@ def _load_sb3(
         ) from None
 
 
-def initialise_from(model: Any, path: Path, advice: str) -> None:
+def initialise_from(model: Any, path: Path, advice: str, keep_ent_coef: bool = False) -> None:
     """``agent.init_from``: the weights and optimiser states of another agent's best model (its
     step counters and random state are not taken). The entropy coefficient starts again at its
-    initial value with either backend (its optimiser's state is taken): SB3's
+    initial value (its optimiser's state is taken), with either backend: SB3's
     ``set_parameters`` does not carry ``log_ent_coef``, and SBX's agents, which until
-    2026-12-21 kept the coefficient agent4 had learnt, now start as SB3's do."""
+    2026-12-21 kept the coefficient agent4 had learnt, now start as SB3's do; with
+    ``keep_ent_coef`` (``agent.init_ent_coef: keep``) it is the starting agent's."""
     backend, written_by = "sbx" if is_sbx(model) else "sb3", file_backend(path)
     if written_by != backend:
         raise DataError(
@@ -312,10 +321,35 @@ def initialise_from(model: Any, path: Path, advice: str) -> None:
     if backend == "sbx":
         data = _read_npz(path, advice)
         _check_algorithm(path, _npz_algorithm(data), model_algorithm(model), advice)
-        _restore(model, data, path, advice, full=False)
+        _restore(model, data, path, advice, full=False, keep_ent_coef=keep_ent_coef)
     else:
         _check_algorithm(path, file_algorithm(path, advice), model_algorithm(model), advice)
         model.set_parameters(str(path), exact_match=True, device=model.device)
+        if keep_ent_coef:
+            _keep_sb3_ent_coef(model, path, advice)
+
+
+def _keep_sb3_ent_coef(model: Any, path: Path, advice: str) -> None:
+    """The learnt entropy coefficient of the SB3 agent at ``path`` into ``model`` (which
+    ``set_parameters`` leaves at its initial value)."""
+    import torch
+    from stable_baselines3.common.save_util import load_from_zip_file
+
+    if getattr(model, "log_ent_coef", None) is None:
+        raise DataError(
+            f"agent.init_ent_coef=keep: {str(path)!r} has no learnt entropy coefficient "
+            "(agent.ent_coef is a number); set agent.init_ent_coef=reset"
+        )
+    try:
+        _, _, variables = load_from_zip_file(str(path), device=model.device, load_data=False)
+        value = (variables or {})["log_ent_coef"]
+    except Exception as exc:
+        raise DataError(
+            f"agent {str(path)!r}: its entropy coefficient cannot be read ({type(exc).__name__}); "
+            f"{advice}"
+        ) from None
+    with torch.no_grad():
+        model.log_ent_coef.copy_(value)
 
 
 def load_policy(path: Path, cfg: Any, env: Any, advice: str) -> Any:

@@ -76,6 +76,7 @@ def hparams(cfg: ExperimentConfig) -> dict[str, Any]:
         "backend": a.backend,
         "algorithm": a.algorithm,
         "init_from": a.init_from or "-",
+        "init_ent_coef": a.init_ent_coef if a.init_from else "-",
     }
 
 
@@ -242,7 +243,10 @@ def _load_or_create(
         model = backend.make_model(cfg, vec, kwargs)
         if init is not None:
             backend.initialise_from(
-                model, init, f"retrain {cfg.agent.init_from!r} or set agent.init_from=''"
+                model,
+                init,
+                f"retrain {cfg.agent.init_from!r} or set agent.init_from=''",
+                keep_ent_coef=cfg.agent.init_ent_coef == "keep",
             )
             log(f"[{name}] initialised from {init}")
         return model
