@@ -129,6 +129,14 @@ def test_bad_values_name_key_value_and_allowed(override, needle):
     assert "\n" not in msg
 
 
+def test_keeping_the_entropy_coefficient_needs_a_learnt_one():
+    with pytest.raises(
+        ConfigError, match="agent.init_ent_coef: invalid value 'keep' with agent.ent_coef=0.1"
+    ):
+        load_config("tiny", ["agent.init_ent_coef=keep", "agent.ent_coef=0.1"])
+    assert load_config("tiny", ["agent.init_ent_coef=keep"]).agent.init_ent_coef == "keep"
+
+
 def test_unknown_preset_lists_presets():
     with pytest.raises(ConfigError, match="presets: .*quick"):
         load_config("quik")
@@ -277,14 +285,23 @@ def test_a_config_stored_before_a_key_was_added_is_complete(tmp_path: Path):
     (run / "config.yaml").write_text(yaml.safe_dump(data))
     # the defaults, but agent.select_by: before it, agents were picked by the per-view C_diff;
     # and a new view was any pose twice the IK tolerances from every fused view's
-    before = [f"{k}={v}" for k, v in ADDED_KEYS.items() if v is not None]
+    # agent.init_ent_coef: SB3's agents started the coefficient again, SBX's kept it
+    before = [
+        f"{k}={v(data) if callable(v) else v}" for k, v in ADDED_KEYS.items() if v is not None
+    ]
     assert before == [
+        "agent.init_ent_coef=reset",
         "agent.select_by=cdiff",
         "env.new_view_min_rotation_deg=-1.0",
         "env.new_view_min_position_m=-1.0",
     ]
     reopened = open_run(run)[1]
     assert reopened == with_overrides(cfg, *before) and selection_metric(reopened) == "cdiff"
+    sbx, _ = open_run(tmp_path / "sbx", "tiny", ["agent.backend=sbx"])
+    stored = yaml.safe_load((sbx / "config.yaml").read_text())
+    del stored["agent"]["init_ent_coef"]
+    (sbx / "config.yaml").write_text(yaml.safe_dump(stored))
+    assert open_run(sbx)[1].agent.init_ent_coef == "keep"
     del data["env"]["observation"]
     (run / "config.yaml").write_text(yaml.safe_dump(data))
     with pytest.raises(ConfigError, match=r"no 'env.observation'"):

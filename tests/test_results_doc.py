@@ -102,13 +102,21 @@ def test_a_run_folders_digest_makes_the_same_document_where_the_folder_is_gone(
     from nbv.cli import main
     from nbv.evaluate.results_doc import digest_name
     from nbv.results import ClassifierAccuracy
-    from nbv.run import RunLayout
+    from nbv.run import RunLayout, read_times
     from nbv.stages import record_time
 
     runs = []
     for seed, rand in enumerate(([0.5, 0.6, 0.7], [0.5, 0.7, 0.7])):
         run, _ = tiny_copy(tiny_run, tmp_path / f"s{seed}", [f"seed={seed}"], parts=("images",))
-        curves = {"agent": [0.5, 0.8, 0.9], "random": rand, "oracle": [0.5, 1.0, 1.0]}
+        # not in name order, and two baselines tied after all actions (the first in the
+        # evaluation's order is the strongest): a digest keeps the order
+        curves = {
+            "agent": [0.5, 0.8, 0.9],
+            "random": rand,
+            "sweep": [0.5, 0.55, 0.6],
+            "fixed_tour": [0.5, 0.65, 0.7],
+            "oracle": [0.5, 1.0, 1.0],
+        }
         extra = {
             p: {
                 "deployable": p != "oracle",
@@ -119,6 +127,9 @@ def test_a_run_folders_digest_makes_the_same_document_where_the_folder_is_gone(
         }
         fake_evaluation(run, curves, extra)
         record_time(run, "dataset", 60.0 + seed)
+        for jobs, seconds in ((16, 120.0), (4, 60.0)):
+            record_time(run, f"reproduce_jobs{jobs}", seconds, RunLayout(run).wall_time)
+        assert list(read_times(RunLayout(run).wall_time)) == ["reproduce_jobs16", "reproduce_jobs4"]
         accuracy = {"accuracy": 70.0 + seed / 3, "per_class": [], "n_test": 9, "paper": 68.39}
         ClassifierAccuracy(
             preset="tiny", image_size_px=32, width=0.5, models={"objects": {"objects": accuracy}}
@@ -145,7 +156,9 @@ def test_a_run_folders_digest_makes_the_same_document_where_the_folder_is_gone(
     note = text.split("\n\n")[2]
     assert note.startswith("Runs given as digests (`.json`) were read from them")
     assert text.replace(note + "\n\n", "").split("\n", 3)[3] == from_folders.split("\n", 3)[3]
-    assert "| 1 | 1.0 | - |" in text and "70.3" in text  # seed 1's times and classifier
+    assert "| 1 | 1.0 | 2.0 min with --jobs 16, 1.0 min with --jobs 4 |" in text  # seed 1's times
+    assert "70.3" in text  # and its classifier
+    assert "a5 does not beat random, the strongest label-free" in text  # the first of the tie
     assert "Refused actions (% of the actions)" in text
     assert figure.read_bytes() == drawn
 
@@ -161,6 +174,16 @@ def test_a_run_folders_digest_makes_the_same_document_where_the_folder_is_gone(
     )
     assert main(["results", "--runs", str(tmp_path), "--out", str(out)]) == 2
     assert "neither an nbv run folder" in capsys.readouterr().err
+    damaged.write_text(named[0].read_text().replace('"seed": 0,', ""))
+    assert main(["results", "--runs", str(damaged), "--out", str(out)]) == 2
+    assert "its config: damaged or incomplete (no 'seed'" in capsys.readouterr().err
+    assert main(["results", "--runs", str(named[0]), str(named[0]), "--out", str(out)]) == 2
+    assert "the same study with the same seed (0" in capsys.readouterr().err  # not counted twice
+    stale = named[1].read_text().replace(f'"run": "{runs[1]}"', '"run": "elsewhere/seed-1"')
+    named[1].write_text(stale)  # a digest file of another run where this run's would go
+    again, _ = tiny_copy(tiny_run, runs[1], ["seed=1"], parts=())
+    assert main(["results", "--runs", str(again), "--out", str(out)]) == 2
+    assert "holds run 'elsewhere/seed-1'" in capsys.readouterr().err
     assert out.read_bytes() == before  # nothing written on bad input
 
 

@@ -557,8 +557,8 @@ def from_dict(cls: type, data: dict[str, Any] | None, prefix: str = "") -> Any:
 
 
 #: Keys added after run folders were first written, each with the value that is the behaviour
-#: of the versions before it (None: its default is), so a stored config without it is complete
-#: and means what it meant (:func:`with_added_keys`).
+#: of the versions before it (None: its default is; a function: of the stored config), so a
+#: stored config without it is complete and means what it meant (:func:`with_added_keys`).
 ADDED_KEYS: dict[str, Any] = {
     "scene.camera.view": None,
     "scene.camera.window_m": None,
@@ -569,7 +569,10 @@ ADDED_KEYS: dict[str, Any] = {
     "agent.overlap": None,
     "agent.backend": None,
     "agent.algorithm": None,
-    "agent.init_ent_coef": None,
+    # before it, SB3's agents started the coefficient again and SBX's kept it
+    "agent.init_ent_coef": lambda data: (
+        "keep" if (data.get("agent") or {}).get("backend") == "sbx" else "reset"
+    ),
     "agent.select_by": "cdiff",  # before it, every agent was picked by the per-view C_diff
     "classifier.finetune_lr": None,
     "classifier.finetune_lr_step_epochs": None,
@@ -586,6 +589,8 @@ def with_added_keys(data: dict[str, Any]) -> dict[str, Any]:
     value its version meant."""
     out = copy.deepcopy(data)
     for key, before in ADDED_KEYS.items():
+        if callable(before):  # the value its version meant depends on the rest of the config
+            before = before(data)
         if before is None:
             continue
         *parents, leaf = key.split(".")
@@ -787,6 +792,24 @@ def load_stored(path: Path, overrides: typing.Iterable[str] = ()) -> ExperimentC
     return cfg
 
 
+def stored_config(data: Any, where: str, advice: str) -> ExperimentConfig:
+    """A config nbv wrote (a run folder's config.yaml, a run digest's), as a nested dict: it
+    must be complete (a file cut short would otherwise get defaults, the paper's scale, for what
+    it lost), keys added since read as its version meant them (:func:`with_added_keys`), and
+    valid; otherwise a one-line error naming ``where`` with ``advice``."""
+    if not isinstance(data, dict):
+        what = "empty" if data is None else "not the mapping nbv writes"
+        raise ConfigError(f"{where}: damaged ({what}); {advice}")
+    lost = missing_key(ExperimentConfig, data)
+    if lost:
+        raise ConfigError(
+            f"{where}: damaged or incomplete (no {lost!r}; nbv writes every key); {advice}"
+        )
+    cfg = from_dict(ExperimentConfig, with_added_keys(data))
+    validate(cfg)
+    return cfg
+
+
 def with_overrides(cfg: ExperimentConfig, *overrides: str) -> ExperimentConfig:
     """``cfg`` with ``key.path=value`` overrides applied, checked like a loaded config."""
     new = from_dict(ExperimentConfig, apply_overrides(to_dict(cfg), overrides))
@@ -817,6 +840,11 @@ def validate(cfg: ExperimentConfig) -> None:
             f"scene.camera.near_m: {cfg.scene.camera.near_m} must be below far_m {cfg.scene.camera.far_m}"
         )
     _check_sac_number("ent_coef", cfg.agent.ent_coef, "auto | auto_<initial value> | a number > 0")
+    if cfg.agent.init_ent_coef == "keep" and not cfg.agent.ent_coef.startswith("auto"):
+        raise ConfigError(
+            f"agent.init_ent_coef: invalid value 'keep' with agent.ent_coef={cfg.agent.ent_coef} "
+            "(allowed: reset; keep takes a learnt coefficient, agent.ent_coef auto or auto_<x>)"
+        )
     _check_sac_number("target_entropy", cfg.agent.target_entropy, "auto | a number")
     if not cfg.agent.net_arch or min(cfg.agent.net_arch) < 1:
         raise ConfigError(

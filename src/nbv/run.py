@@ -21,11 +21,10 @@ from nbv.config import (
     load_config,
     load_raw,
     load_yaml,
-    missing_key,
     save_config,
+    stored_config,
     to_dict,
     validate,
-    with_added_keys,
     with_overrides,
     yaml_error,
 )
@@ -74,16 +73,7 @@ def open_run(
             raise ConfigError(f"{stored}: damaged, not text; {advice}") from None
         except OSError as exc:
             raise ConfigError(f"{stored}: cannot be read ({exc.strerror})") from None
-        if not isinstance(data, dict):
-            what = "empty" if data is None else "not the mapping nbv writes"
-            raise ConfigError(f"{stored}: damaged ({what}); {advice}")
-        lost = missing_key(ExperimentConfig, data)
-        if lost:
-            raise ConfigError(
-                f"{stored}: damaged or incomplete (no {lost!r}; nbv writes every key); {advice}"
-            )
-        cfg = from_dict(ExperimentConfig, with_added_keys(data))
-        validate(cfg)
+        cfg = stored_config(data, str(stored), advice)
         if config is not None or overrides:
             given = load_config(config, overrides) if config else with_overrides(cfg, *overrides)
             validate(given)

@@ -94,7 +94,7 @@ def _t_interval(values: list[float]) -> tuple[float, float, float] | None:
 
 
 #: what the across-seed tables read of each policy's metrics.json
-_SEED_KEYS = ("refused_actions", "new_views_per_episode")
+SEED_KEYS = ("refused_actions", "new_views_per_episode")
 
 _PerRun = list[dict[str, dict[str, dict[str, Any]]]]
 
@@ -102,7 +102,7 @@ _PerRun = list[dict[str, dict[str, dict[str, Any]]]]
 def run_evaluations(run: Path) -> dict[str, dict[str, dict[str, Any]]]:
     """What the across-seed tables read of one run: agent -> policy -> its accuracy curves by
     decision rule (after k = 0..T actions), whether it is label-free (``deployable``) and the
-    :data:`_SEED_KEYS` it has, each evaluation's metrics read once (a run digest keeps this:
+    :data:`SEED_KEYS` it has, each evaluation's metrics read once (a run digest keeps this:
     :class:`nbv.evaluate.results_doc.RunDigest`)."""
     by_agent: dict[str, dict[str, dict[str, Any]]] = {}
     for files in RunLayout(run).all_evaluations():
@@ -113,7 +113,7 @@ def run_evaluations(run: Path) -> dict[str, dict[str, dict[str, Any]]]:
             path = files.metrics(policy_folder(s.protocol, policy))
             if path.exists():
                 m = load_policy_metrics(path)
-                kept = {k: m[k] for k in _SEED_KEYS if k in m}
+                kept = {k: m[k] for k in SEED_KEYS if k in m}
                 by_agent.setdefault(s.agent, {})[policy] = {
                     **kept,
                     "deployable": bool(m.get("deployable", False)),
@@ -418,7 +418,7 @@ def _refusal_rows(per_run: _PerRun, over: str) -> list[str]:
     for by_agent in per_run:
         for agent, by_policy in by_agent.items():
             for policy, m in by_policy.items():
-                if all(k in m for k in _SEED_KEYS):
+                if all(k in m for k in SEED_KEYS):
                     value = (m["refused_actions"], m["new_views_per_episode"])
                     both.setdefault(agent, {}).setdefault(policy, []).append(value)
     if not both:

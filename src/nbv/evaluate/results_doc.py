@@ -13,9 +13,9 @@ are gone, still make their document, byte for byte the one their folders made.
 
 from __future__ import annotations
 
-import dataclasses
 import datetime
 import json
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar
@@ -23,8 +23,9 @@ from typing import Any, ClassVar
 import numpy as np
 
 from nbv import paper
-from nbv.config import ExperimentConfig, from_dict, load_config, to_dict, validate, with_added_keys
+from nbv.config import ExperimentConfig, load_config, stored_config, to_dict
 from nbv.errors import ConfigError, DataError
+from nbv.evaluate.report import SEED_KEYS
 from nbv.io import JsonRecord, read_json
 from nbv.paper import MODEL_LABELS
 from nbv.results import ClassifierAccuracy
@@ -57,31 +58,29 @@ class RunDigest(JsonRecord):
 
     @classmethod
     def check(cls, data: dict[str, Any]) -> bool:
-        def curves_ok(m: Any) -> bool:
+        def number(v: Any) -> bool:
+            return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+        def mapping(v: Any, values: Callable[[Any], bool]) -> bool:
+            return isinstance(v, dict) and all(values(x) for x in v.values())
+
+        def policy(m: Any) -> bool:
             return (
                 isinstance(m, dict)
-                and isinstance(m.get("curves"), dict)
-                and all(
-                    isinstance(c, list) and all(isinstance(v, (int, float)) for v in c)
-                    for c in m["curves"].values()
-                )
+                and mapping(m.get("curves"), lambda c: isinstance(c, list) and all(map(number, c)))
+                and all(number(m[k]) for k in SEED_KEYS if k in m)
             )
 
-        evals = data.get("evaluations")
         return (
             data.get("digest") == cls.FORMAT
             and isinstance(data.get("run"), str)
-            and all(isinstance(data.get(k), dict) for k in cls._MAPPINGS)
-            and isinstance(evals, dict)
-            and all(
-                isinstance(by_policy, dict) and all(curves_ok(m) for m in by_policy.values())
-                for by_policy in evals.values()
-            )
+            and isinstance(data.get("config"), dict)
+            and mapping(data.get("provenance"), lambda m: isinstance(m, dict))
+            and mapping(data.get("classifiers"), lambda sets: mapping(sets, number))
+            and mapping(data.get("timings"), number)
+            and mapping(data.get("wall_time"), number)
+            and mapping(data.get("evaluations"), lambda by_policy: mapping(by_policy, policy))
         )
-
-    _MAPPINGS: ClassVar[tuple[str, ...]] = (
-        "config", "provenance", "classifiers", "timings", "wall_time", "evaluations"
-    )  # fmt: skip
 
     @classmethod
     def of_run(cls, run: Path) -> RunDigest:
@@ -110,19 +109,28 @@ class RunDigest(JsonRecord):
         )
 
     def experiment(self, where: Path | str) -> ExperimentConfig:
-        """The run's config, checked as a stored one (keys added since: as its version meant)."""
+        """The run's config, checked as a stored one (complete; keys added since as its
+        version meant them): a damaged one is a one-line error naming ``where``."""
+        advice = "write it again with `nbv results` from its run folder"
+        name = f"run digest {str(where)!r}"
         try:
-            cfg = from_dict(ExperimentConfig, with_added_keys(self.config))
-            validate(cfg)
+            return stored_config(self.config, f"{name}: its config", advice)
         except ConfigError as exc:
-            raise DataError(f"run digest {str(where)!r}: its config is not valid ({exc})") from None
-        return cfg
+            said = str(exc)
+            if not said.startswith(name):  # a value out of range: from_dict's own words
+                said = f"{name}: its config is not valid ({said}); {advice}"
+            raise DataError(said) from None
 
     def save(self, path: Path) -> None:
-        from nbv.io import atomic_write_text
-
-        text = json.dumps(dataclasses.asdict(self), indent=1, sort_keys=True, default=str)
-        atomic_write_text(path, text + "\n")
+        """The digest as ``path`` (atomically), unless ``path`` holds another run's."""
+        if path.exists():
+            other = RunDigest.load(path, "delete it or write this document elsewhere").run
+            if other != self.run:
+                raise ConfigError(
+                    f"run digest {str(path)!r} holds run {other!r}, not {self.run!r} (their "
+                    "names are the same file name); give one of the run folders another path"
+                )
+        self.to_json(path)
 
 
 def read_run(path: Path) -> RunDigest:
@@ -157,7 +165,15 @@ def studies(runs: list[RunDigest]) -> list[_Study]:
     groups: dict[str, _Study] = {}
     for d in runs:
         cfg = d.experiment(d.run)
-        groups.setdefault(_study_key(cfg), []).append((d, cfg))
+        group = groups.setdefault(_study_key(cfg), [])
+        twice = [o.run for o, c in group if c.seed == cfg.seed]
+        if twice:
+            raise ConfigError(
+                f"--runs: {d.run!r} and {twice[0]!r} are the same study with the same seed "
+                f"({cfg.seed}; a run folder and its digest, or a rerun): give one, or the "
+                "intervals over seeds would count it twice"
+            )
+        group.append((d, cfg))
     return list(groups.values())
 
 
@@ -322,10 +338,19 @@ def results_markdown(
     ``digests``: a folder where each run folder's :class:`RunDigest` is written
     (:func:`digest_name`), to make the document again where the folder is not."""
     read = [read_run(r) for r in runs]
+    grouped = studies(read)  # refuses a seed given twice before anything is written
     if digests is not None:
-        for path, d in zip(runs, read, strict=True):
-            if path.is_dir():
-                d.save(digests / digest_name(d.run))
+        made = [d for path, d in zip(runs, read, strict=True) if path.is_dir()]
+        names: dict[str, str] = {}
+        for d in made:
+            name = digest_name(d.run)
+            if names.setdefault(name, d.run) != d.run:
+                raise ConfigError(
+                    f"--runs: {names[name]!r} and {d.run!r} would have the same digest "
+                    f"{name!r}; give one of the run folders another path"
+                )
+        for d in made:
+            d.save(digests / digest_name(d.run))
     today = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d")
     lines = [
         "# Results",
@@ -346,7 +371,7 @@ def results_markdown(
             "",
         ]
     linked = set()  # the figures this document shows
-    for i, group in enumerate(studies(read), start=1):
+    for i, group in enumerate(grouped, start=1):
         link = None
         if figures is not None:
             name = f"{prefix}-{i}-{_slug(group[0][1].name)}.png"
