@@ -83,8 +83,8 @@ class RunDigest(JsonRecord):
         )
 
     @classmethod
-    def of_run(cls, run: Path) -> RunDigest:
-        """The digest of the run folder ``run``."""
+    def of_run(cls, run: Path, cfg: ExperimentConfig) -> RunDigest:
+        """The digest of the run folder ``run``, whose config is ``cfg``."""
         from nbv.evaluate.report import run_evaluations
 
         layout = RunLayout(run)
@@ -98,7 +98,7 @@ class RunDigest(JsonRecord):
         return cls(
             digest=cls.FORMAT,
             run=str(run),
-            config=to_dict(open_run(run)[1]),
+            config=to_dict(cfg),
             provenance=read_json(layout.provenance, "provenance")
             if layout.provenance.exists()
             else {},
@@ -133,14 +133,15 @@ class RunDigest(JsonRecord):
         self.to_json(path)
 
 
-def read_run(path: Path) -> RunDigest:
-    """``--runs``' one entry: a run folder (read into its digest) or a digest file."""
+def read_run(path: Path) -> tuple[RunDigest, ExperimentConfig]:
+    """``--runs``' one entry: a run folder (read into its digest) or a digest file, and the
+    run's config (read once; a digest's that is not valid names the digest file)."""
     if path.is_dir() and RunLayout(path).config.exists():
-        return RunDigest.of_run(path)
+        cfg = open_run(path)[1]
+        return RunDigest.of_run(path, cfg), cfg
     if path.is_file() and path.suffix == ".json":
         d = RunDigest.load(path, "write it again with `nbv results` from its run folder")
-        d.experiment(path)  # a config that is not valid names the digest file
-        return d
+        return d, d.experiment(path)
     raise ConfigError(
         f"--runs: {str(path)!r} is neither an nbv run folder (with a config.yaml) nor a run "
         "digest (a .json file `nbv results` wrote)"
@@ -160,11 +161,11 @@ def _study_key(cfg: ExperimentConfig) -> str:
     return json.dumps({**to_dict(cfg), "seed": 0}, sort_keys=True, default=str)
 
 
-def studies(runs: list[RunDigest]) -> list[_Study]:
-    """``runs`` grouped into studies (the same config but for the seed), in the order given."""
+def studies(runs: _Study) -> list[_Study]:
+    """``runs`` (each run's digest and config) grouped into studies (the same config but for
+    the seed), in the order given."""
     groups: dict[str, _Study] = {}
-    for d in runs:
-        cfg = d.experiment(d.run)
+    for d, cfg in runs:
         group = groups.setdefault(_study_key(cfg), [])
         twice = [o.run for o, c in group if c.seed == cfg.seed]
         if twice:
@@ -340,7 +341,7 @@ def results_markdown(
     read = [read_run(r) for r in runs]
     grouped = studies(read)  # refuses a seed given twice before anything is written
     if digests is not None:
-        made = [d for path, d in zip(runs, read, strict=True) if path.is_dir()]
+        made = [d for path, (d, _) in zip(runs, read, strict=True) if path.is_dir()]
         names: dict[str, str] = {}
         for d in made:
             name = digest_name(d.run)
