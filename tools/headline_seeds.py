@@ -3,12 +3,12 @@
 agent5-deployable minus the label-free baselines strongest in README's table (IK-checked
 ``random``, the ``fixed_tour``), points of fused accuracy after k actions: seeds 0 and 1 as
 docs/RESULTS.md gives them (their run folders are gone; each value there is an exact multiple of
-1/180 rounded to 0.1, restored here), the seeds of the run folders given from their evaluations,
-then the mean [95 % t-interval over the seeds] with the documents' formula. Once every seed has
-a folder or a digest, ``nbv results`` makes this table itself; this script is what README's
-combined row was computed with until then::
+1/180 rounded to 0.1, restored here), the later seeds from what ``nbv results --runs`` reads
+(a run folder or its digest), then the mean [95 % t-interval over the seeds] with the documents'
+formula. Once every seed has a folder or a digest, ``nbv results`` makes this table itself; this
+script is what README's combined row was computed with until then, from the committed digests::
 
-    python tools/headline_seeds.py runs/standard-sweep/seed-2 runs/standard-sweep/seed-3
+    python tools/headline_seeds.py docs/results/digests/runs-standard-sweep-seed-{2,3}.json
 """
 
 from __future__ import annotations
@@ -16,7 +16,8 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from nbv.evaluate.report import _t_interval, run_evaluations
+from nbv.evaluate.report import _t_interval
+from nbv.evaluate.results_doc import read_run
 
 KS = (1, 2, 3, 5, 10)
 #: docs/RESULTS.md, "The standard preset, seeds 0, 1": agent5-deployable minus each baseline
@@ -31,7 +32,7 @@ def main(runs: list[Path]) -> None:
         b: {k: [] for k in KS} for b in RESULTS_MD_SEEDS_0_1
     }
     for run in runs:
-        ev = run_evaluations(run)["agent5-deployable"]
+        ev = read_run(run)[0].evaluations["agent5-deployable"]
         agent = ev["agent"]["curves"]["fused"]
         print(f"{run}: agent5-deployable fused after 3 actions {100 * agent[3]:.1f} %")
         for base in from_runs:
