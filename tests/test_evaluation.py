@@ -317,11 +317,38 @@ def test_the_seed_table_names_the_strongest_label_free_baseline_over_the_runs(tm
         "k: it shows no detected difference after k = 1 actions (95 % t-intervals over the "
         "seeds of the paired differences)."
     )
-    assert lines[2].startswith("Each deployable agent minus its strongest label-free baseline")
+    # then after how many actions the agent reaches 95 %: never within this one action
+    assert lines[2] == (
+        "Over 3 seeds: a5 does not reach 95 % fused accuracy within 1 actions (the mean over "
+        "the seeds; each seed after k = -, -, -; -: not within 1)."
+    )
+    assert lines[4].startswith("Each deployable agent minus its strongest label-free baseline")
     table = lines[: lines.index("", 6)]
     rows = [line for line in table if line.startswith("| a5 |")]
     # +10, +20, +5 points: mean +11.7, the t-interval over 3 runs reaches below zero
     assert rows == ["| a5 | fixed_tour | 3 | +10.0, +20.0, +5.0: +11.7 [-7.3, +30.6] |"]
+
+
+def test_the_seed_table_says_after_how_many_actions_the_agent_reaches_95_percent(tmp_path):
+    from nbv.evaluate.report import seed_table
+
+    agent_curves = ([0.5, 0.9, 0.95, 1.0], [0.5, 0.96, 0.97, 1.0], [0.5, 0.8, 0.9, 0.94])
+    runs = []
+    for seed, agent in enumerate(agent_curves):
+        runs.append(tmp_path / f"s{seed}")
+        curves = {"agent": agent, "random": [0.5, 0.6, 0.7, 0.8]}
+        fake_evaluation(runs[-1], curves, {p: {"deployable": True} for p in curves})
+    lines = seed_table(runs)
+    # the mean: 0.887, 0.94, 0.98 after 1, 2, 3; each seed first at 95 % after 2, 1 and never
+    assert (
+        "Over 3 seeds: a5 reaches 95 % fused accuracy after k = 3 actions (the mean over the "
+        "seeds; each seed after k = 2, 1, -; -: not within 3)."
+    ) in lines
+    one = seed_table(runs[1:2])
+    assert "In one run: a5 reaches 95 % fused accuracy after k = 1 actions." in one
+    # a policy that is not label-free gets no such sentence
+    fake_evaluation(tmp_path / "lab", {"agent": [0.5, 1.0]}, {"agent": {"deployable": False}})
+    assert not any("95 % fused accuracy" in line for line in seed_table([tmp_path / "lab"]))
 
 
 def test_the_seed_table_gives_the_agent_minus_the_strongest_baseline_at_each_k(tmp_path):

@@ -304,6 +304,7 @@ def seed_table_of(per_run: _PerRun) -> list[str]:
         head_rows = {a: {p: diffs[a][p]} for a, p in strongest.items() if p in diffs.get(a, {})}
         lines = [
             *_seed_verdicts(head_rows, ks),
+            *_seed_reach(acc, _deployable(per_run)),
             "Each deployable agent minus its strongest label-free baseline (no label, no simulator "
             "look-ahead; the one with the highest mean fused accuracy after all actions over the "
             "runs), points of fused accuracy after k actions, paired on each run's start poses: "
@@ -348,6 +349,48 @@ def _seed_verdicts(head_rows: dict[str, dict[str, list[list[float]]]], ks: list[
             if diffs:
                 why = "95 % t-intervals over the seeds of the paired differences"
                 out += [f"Over {len(curves)} seeds: " + _verdict(agent, policy, diffs, why), ""]
+    return out
+
+
+#: the fused accuracy whose first action count the across-seed tables name (issue 30's goal)
+REACH_ACCURACY = 0.95
+
+
+def _first_reaching(curve: list[float], level: float) -> int | None:
+    """The first k >= 1 after which ``curve`` is at least ``level`` (None: never)."""
+    return next((k for k in range(1, len(curve)) if curve[k] >= level - 1e-9), None)
+
+
+def _seed_reach(
+    acc: dict[str, dict[str, list[list[float]]]],
+    deployable: set[tuple[str, str]],
+    level: float = REACH_ACCURACY,
+) -> list[str]:
+    """One sentence per deployable agent: after how many actions its fused accuracy, the mean
+    over the runs, first reaches ``level``, and after how many each run's does."""
+    out = []
+    for agent, by_policy in sorted(acc.items()):
+        curves = by_policy.get("agent", [])
+        if (agent, "agent") not in deployable or not curves:
+            continue
+        steps = min(len(c) for c in curves) - 1
+        mean = [float(np.mean([c[k] for c in curves])) for k in range(steps + 1)]
+        each = [_first_reaching(c[: steps + 1], level) for c in curves]
+        at = _first_reaching(mean, level)
+        pct = f"{100 * level:.0f} %"
+        said = (
+            f"reaches {pct} fused accuracy after k = {at} actions"
+            if at is not None
+            else f"does not reach {pct} fused accuracy within {steps} actions"
+        )
+        if len(curves) == 1:
+            out += [f"In one run: {agent} {said}.", ""]
+            continue
+        each_text = ", ".join("-" if k is None else str(k) for k in each)
+        never = f"; -: not within {steps}" if None in each else ""
+        said += f" (the mean over the seeds; each seed after k = {each_text}{never})"
+        over = f"Over {len(curves)} seeds"
+        out += [f"{over}: {agent} {said}.", ""]
     return out
 
 
