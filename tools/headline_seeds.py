@@ -8,7 +8,7 @@ docs/RESULTS.md gives them (their run folders are gone; each value there is an e
 formula. Once every seed has a folder or a digest, ``nbv results`` makes this table itself; this
 script is what README's combined row was computed with until then, from the committed digests::
 
-    python tools/headline_seeds.py docs/results/digests/runs-standard-sweep-seed-{2,3}.json
+    python tools/headline_seeds.py docs/results/digests/runs-standard-sweep-seed-{2,3,4}.json
 """
 
 from __future__ import annotations
