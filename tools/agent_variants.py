@@ -32,6 +32,11 @@ minus each seed's strongest label-free baseline):
   .venv/bin/python tools/agent_variants.py --source runs/q0 --root runs/i30q \
       --figure runs/i30q/s100 runs/i30q/s101 runs/i30q/s102
 
+With ``--init-from-source`` each variant's agent starts where the preset starts it
+(agent5-deployable from agent4-deployable, copied from --source, which must have trained it:
+``nbv agent train --agent agent4 --observation deployable --run <source>``), as the headline
+runs do; the tables made before 2026-12-21's last search trained from scratch (docs/SEARCH.md).
+
 Resumable: a variant whose training or evaluation is done is not redone (the stages resume).
 Writes results.json and results.md under --root.
 """
@@ -109,8 +114,18 @@ BASELINE_POLICIES = ("random", "sweep", "greedy", "oracle")
 
 
 def run_variant(
-    name: str, source: Path, root: Path, preset: str, steps: int, seed: int, episodes: int
+    name: str,
+    source: Path,
+    root: Path,
+    preset: str,
+    steps: int,
+    seed: int,
+    episodes: int,
+    init_from_source: bool = False,
 ) -> dict[str, object]:
+    """One variant's run folder under ``root``: its agent trained (from scratch, or with
+    ``init_from_source`` from the agent the preset starts it from, as --source trained it)
+    and evaluated."""
     from nbv.agent.sac import train
     from nbv.config import with_overrides
     from nbv.results import EvalSummary, TrainingSummary
@@ -130,7 +145,19 @@ def run_variant(
     if not layout.classifiers.exists():
         shutil.copytree(RunLayout(source).classifiers, layout.classifiers)
     agent, acfg = agent_config(cfg, AGENTS.get(name, AGENT))
-    acfg = with_overrides(acfg, "agent.init_from=")  # from scratch: every variant alike
+    if init_from_source and acfg.agent.init_from:  # as the preset: agent5 from agent4
+        start = layout.agent(acfg.agent.init_from)
+        if not start.best.exists():
+            given = RunLayout(source).agent(acfg.agent.init_from)
+            if not given.best.exists():
+                raise SystemExit(
+                    f"--init-from-source: {given.best} does not exist; train it first "
+                    f"(nbv agent train --run {source} ...)"
+                )
+            start.dir.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(given.best, start.best)
+    else:
+        acfg = with_overrides(acfg, "agent.init_from=")  # from scratch: every variant alike
     files = layout.agent(agent)
     t0 = time.perf_counter()
     training = (
@@ -257,7 +284,9 @@ def summary(roots: list[Path]) -> str:
         + " | refused | new views |",
         "|---|---|---|" + "---|" * (len(KS) + 3 + 2 * len(DIFF_KS)),
     ]
-    rows = [(name, AGENTS.get(name, AGENT), ("agent", "random", "sweep")) for name in VARIANTS]
+    rows: list[tuple[str, str, tuple[str, ...]]] = [
+        (name, AGENTS.get(name, AGENT), ("agent", "random", "sweep")) for name in VARIANTS
+    ]
     rows.append((BASELINES, AGENT, BASELINE_POLICIES))
     for name, agent, policies in rows:
         runs = [r / name for r in roots if RunLayout(r / name).evaluation(agent).summary.exists()]
@@ -468,6 +497,12 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--episodes", type=int, default=10, help="evaluation starts per object")
     ap.add_argument(
+        "--init-from-source",
+        action="store_true",
+        help="start each variant's agent where the preset starts it (agent5-deployable from "
+        "agent4-deployable), taking that agent from --source; without it, from scratch",
+    )
+    ap.add_argument(
         "--baselines",
         action="store_true",
         help=f"also evaluate {', '.join(BASELINE_POLICIES)} in --root/{BASELINES} (no agent)",
@@ -505,7 +540,14 @@ def main() -> int:
         print(f"== {name}", flush=True)
         results.append(
             run_variant(
-                name, args.source, args.root, args.preset, args.steps, args.seed, args.episodes
+                name,
+                args.source,
+                args.root,
+                args.preset,
+                args.steps,
+                args.seed,
+                args.episodes,
+                args.init_from_source,
             )
         )
         out.write_text(json.dumps(results, indent=1))
