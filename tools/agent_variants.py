@@ -35,7 +35,7 @@ minus each seed's strongest label-free baseline):
 With ``--init-from-source`` each variant's agent starts where the preset starts it
 (agent5-deployable from agent4-deployable, copied from --source, which must have trained it:
 ``nbv agent train --agent agent4 --observation deployable --run <source>``), as the headline
-runs do; the tables made before 2026-12-21's last search trained from scratch (docs/SEARCH.md).
+runs do; the tables in docs/SEARCH.md so far were made without it (from scratch).
 
 Resumable: a variant whose training or evaluation is done is not redone (the stages resume).
 Writes results.json and results.md under --root.
