@@ -375,7 +375,6 @@ def _seed_reach(
             continue
         steps = min(len(c) for c in curves) - 1
         mean = [float(np.mean([c[k] for c in curves])) for k in range(steps + 1)]
-        each = [_first_reaching(c[: steps + 1], level) for c in curves]
         at = _first_reaching(mean, level)
         pct = f"{100 * level:.0f} %"
         said = (
@@ -386,11 +385,11 @@ def _seed_reach(
         if len(curves) == 1:
             out += [f"In one run: {agent} {said}.", ""]
             continue
+        each = [_first_reaching(c[: steps + 1], level) for c in curves]
         each_text = ", ".join("-" if k is None else str(k) for k in each)
         never = f"; -: not within {steps}" if None in each else ""
         said += f" (the mean over the seeds; each seed after k = {each_text}{never})"
-        over = f"Over {len(curves)} seeds"
-        out += [f"{over}: {agent} {said}.", ""]
+        out += [f"Over {len(curves)} seeds: {agent} {said}.", ""]
     return out
 
 
