@@ -392,6 +392,59 @@ def test_os_errors_and_damaged_files_are_one_line(tmp_path: Path, capsys):
         record_time(run, "x", 1.0)
 
 
+def test_a_killed_stage_keeps_its_seconds(tmp_path: Path):
+    """A stage's seconds are kept while it runs (``timings.pending.json``), so a call killed
+    with -9 (a lost machine) loses at most one beat of them: the call that resumes the stage
+    adds them to ``timings.json``, also when it finds the killed call had done the work. A call
+    refused before its first beat, or one that finds the stage done, leaves no file."""
+    from nbv.run import pending_times
+    from nbv.stages import StageClock
+
+    run = tmp_path / "r"
+    run.mkdir()
+    timings, pending = run / "timings.json", pending_times(run / "timings.json")
+    code = (
+        "import sys, time; from pathlib import Path; from nbv.stages import StageClock\n"
+        "with StageClock(Path(sys.argv[1]), sys.argv[2], every=0.05):\n    time.sleep(60)\n"
+    )
+
+    proc = subprocess.Popen([sys.executable, "-c", code, str(run), "agent_a"])
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            kept = json.loads(pending.read_text()) if pending.exists() else {}
+            if max(kept.get("agent_a", {}).values(), default=0.0) >= 0.5:
+                break
+            time.sleep(0.05)
+    finally:
+        proc.kill()
+        proc.wait()
+    (seconds,) = json.loads(pending.read_text())["agent_a"].values()
+    assert seconds >= 0.5 and not timings.exists()
+    with StageClock(run, "agent_a") as clock:
+        clock.worked()
+    assert seconds <= json.loads(timings.read_text())["agent_a"] < seconds + 1.0
+    assert not pending.exists()
+    pending.write_text(json.dumps({"agent_b": {"1-2": 7.5}}))  # killed after the work was done
+    with StageClock(run, "agent_b"):  # the resuming call finds the stage done: still counted
+        pass
+    assert json.loads(timings.read_text())["agent_b"] == 7.5 and not pending.exists()
+    before = timings.read_text()
+    with StageClock(run, "agent_b"):  # done, nothing pending: nothing changes
+        pass
+    with pytest.raises(DataError), StageClock(run, "agent_c"):  # refused before any work
+        raise DataError("not trained")
+    assert timings.read_text() == before and not pending.exists()
+    with pytest.raises(KeyboardInterrupt), StageClock(run, "agent_c", every=0.02):
+        time.sleep(0.2)
+        raise KeyboardInterrupt  # Ctrl-C after its first beats: all its seconds stay pending
+    assert list(json.loads(pending.read_text())["agent_c"].values())[0] >= 0.2
+    pending.write_text("{garbage")  # damaged bookkeeping is started again, never an error
+    with StageClock(run, "agent_c") as clock:
+        clock.worked()
+    assert "agent_c" in json.loads(timings.read_text()) and not pending.exists()
+
+
 def test_a_stage_result_file_is_read_back_checked(tiny_run: Path, tmp_path: Path, capsys):
     """Every stage's JSON result goes through its record: the same record back, a file from an
     earlier version without the newer keys loads with their defaults, and a damaged or foreign

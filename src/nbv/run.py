@@ -39,6 +39,12 @@ def read_times(path: Path, what: str = "stage timings") -> dict[str, Any]:
     return read_json(path, what) if path.exists() else {}
 
 
+def pending_times(path: Path) -> Path:
+    """Where the calls of a stage that are running, or were cut short, keep their seconds so
+    far (``timings.pending.json`` beside ``timings.json``; :class:`nbv.stages.StageClock` keeps it)."""
+    return path.with_name(f"{path.stem}.pending.json")
+
+
 def first_difference(a: Any, b: Any, prefix: str = "") -> str | None:
     if isinstance(a, dict) and isinstance(b, dict):
         for k in sorted(set(a) | set(b)):

@@ -4,7 +4,6 @@ a time (``nbv reproduce``), and for several seeds (``nbv sweep``).
 
 from __future__ import annotations
 
-import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -13,7 +12,7 @@ from typing import Any, Literal
 from nbv.config import ExperimentConfig
 from nbv.paper import MODEL_LABELS
 from nbv.run import RunLayout, read_times
-from nbv.stages import log, record_time
+from nbv.stages import StageClock, log
 from nbv.stages.agents import agent_config, train_agent
 from nbv.stages.classifiers import MODEL_TRAIN_SET, evaluate_classifiers, train_model
 from nbv.stages.evaluation import (
@@ -205,17 +204,17 @@ def reproduce(cfg: ExperimentConfig, run: Path, jobs: int = 1) -> tuple[Path, Pa
     (:func:`study_tasks`). Each stage resumes
     where it stopped, so the same command after a crash finishes the study. With ``jobs`` > 1
     the stages that do not depend on each other run at once (:func:`run_tasks`)."""
-    t0 = time.perf_counter()
     before = read_times(RunLayout(run).timings)
-    log(f"[reproduce] preset {cfg.name}: image sets")
-    generate_dataset(cfg, run)
-    run_tasks(cfg, run, study_tasks(cfg), jobs)
-    seconds = time.perf_counter() - t0
-    # each stage adds its seconds only when it did work: a call that found the study done
-    # (e.g. a later `nbv sweep` passing a finished seed) leaves the study's time as it was
-    worked = read_times(RunLayout(run).timings) != before
-    if worked:
-        record_time(run, f"reproduce_jobs{jobs}", seconds, RunLayout(run).wall_time)
+    with StageClock(run, f"reproduce_jobs{jobs}", RunLayout(run).wall_time) as clock:
+        log(f"[reproduce] preset {cfg.name}: image sets")
+        generate_dataset(cfg, run)
+        run_tasks(cfg, run, study_tasks(cfg), jobs)
+        seconds = clock.seconds
+        # each stage adds its seconds only when it did work: a call that found the study done
+        # (e.g. a later `nbv sweep` passing a finished seed) leaves the study's time as it was
+        worked = read_times(RunLayout(run).timings) != before
+        if worked:
+            clock.worked()
     from nbv.evaluate.report import write_report
 
     paths = write_report(run)

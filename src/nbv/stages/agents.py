@@ -3,7 +3,6 @@ training (``agents/<agent>/``)."""
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 
 from nbv.config import OBSERVATIONS, ExperimentConfig, agent_folder_name, with_overrides
@@ -11,7 +10,7 @@ from nbv.errors import ConfigError
 from nbv.results import (
     TrainingSummary,
 )
-from nbv.stages import log, record_time
+from nbv.stages import StageClock, log
 
 
 def agent_config(
@@ -55,10 +54,10 @@ def train_agent(
     if n_envs:
         acfg = with_overrides(acfg, f"agent.n_envs={n_envs}")
     done = finished_training(acfg, run, name) is not None
-    t0 = time.perf_counter()
-    summary = train(acfg, run, name, log=log)
-    if not done:  # a call that found the agent trained adds nothing to the time
-        record_time(run, f"agent_{name}", time.perf_counter() - t0)
+    with StageClock(run, f"agent_{name}") as clock:
+        summary = train(acfg, run, name, log=log)
+        if not done:  # a call that found the agent trained adds nothing to the time
+            clock.worked()
     return summary
 
 

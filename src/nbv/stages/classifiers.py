@@ -3,7 +3,6 @@ trained, then evaluated on both test sets (the paper's Table I)."""
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 from typing import Any
 
@@ -19,7 +18,7 @@ from nbv.results import (
 )
 from nbv.run import RunLayout
 from nbv.seeding import derived_seed
-from nbv.stages import log, record_time
+from nbv.stages import StageClock, log
 
 #: each model and the image set it trains on
 MODEL_TRAIN_SET = {"objects": "objects", "robot": "robot", "robot_pre": "robot"}
@@ -44,34 +43,28 @@ def train_model(cfg: ExperimentConfig, run: Path, model: str) -> Any:
                 f"run `nbv classifier train --model objects --run {run}` first"
             )
     tr, va = data.indices("train"), data.indices("val")
-    t0 = time.perf_counter()
-    result = train_classifier(
-        data.images.take(tr),
-        data.labels[tr],
-        data.images.take(va),
-        data.labels[va],
-        n_classes=len(data.class_names),
-        cfg=cfg.classifier,
-        out_dir=RunLayout(run).classifier(model).dir,
-        seed=derived_seed(cfg.seed, "classifier", list(MODEL_TRAIN_SET).index(model)),
-        init_checkpoint=init,
-        log=lambda m: log(f"[{MODEL_LABELS[model]}] {m}"),
-        class_names=data.class_names,
-    )
-    if result.epochs_this_call:  # a call that found the training done adds nothing
-        record_time(run, f"classifier_{model}", time.perf_counter() - t0)
+    with StageClock(run, f"classifier_{model}") as clock:
+        result = train_classifier(
+            data.images.take(tr),
+            data.labels[tr],
+            data.images.take(va),
+            data.labels[va],
+            n_classes=len(data.class_names),
+            cfg=cfg.classifier,
+            out_dir=RunLayout(run).classifier(model).dir,
+            seed=derived_seed(cfg.seed, "classifier", list(MODEL_TRAIN_SET).index(model)),
+            init_checkpoint=init,
+            log=lambda m: log(f"[{MODEL_LABELS[model]}] {m}"),
+            class_names=data.class_names,
+        )
+        if result.epochs_this_call:  # a call that found the training done adds nothing
+            clock.worked()
     return result
 
 
 def evaluate_classifiers(cfg: ExperimentConfig, run: Path) -> ClassifierAccuracy:
     """Every trained model on both test sets: the paper's table, per-class accuracy, confusion
     matrices (PNG + CSV) and UMAP embeddings of the softmax outputs."""
-    from nbv.classifier import Predictor
-    from nbv.classifier.metrics import accuracy, confusion_matrix, per_class_accuracy
-    from nbv.data.generate import load_image_set
-    from nbv.evaluate import plots
-
-    t0 = time.perf_counter()
     layout = RunLayout(run)
     hashes = {
         model: file_sha256(layout.classifier(model).best)
@@ -82,6 +75,22 @@ def evaluate_classifiers(cfg: ExperimentConfig, run: Path) -> ClassifierAccuracy
     if done is not None:  # a resumed study: nothing to redo (no time is recorded)
         log(f"[classifiers] already evaluated ({', '.join(hashes)}): {layout.accuracy_json}")
         return done
+    with StageClock(run, "classifier_evaluate") as clock:
+        results = _evaluate_models(cfg, run, hashes)
+        clock.worked()
+    return results
+
+
+def _evaluate_models(
+    cfg: ExperimentConfig, run: Path, hashes: dict[str, str]
+) -> ClassifierAccuracy:
+    """:func:`evaluate_classifiers`' work: the models of ``hashes`` on both test sets."""
+    from nbv.classifier import Predictor
+    from nbv.classifier.metrics import accuracy, confusion_matrix, per_class_accuracy
+    from nbv.data.generate import load_image_set
+    from nbv.evaluate import plots
+
+    layout = RunLayout(run)
     sets = {s: load_image_set(run, s, cfg) for s in ("objects", "robot") if s in cfg.dataset.sets}
     models: dict[str, dict[str, dict[str, Any]]] = {}
     for model in hashes:
@@ -142,7 +151,6 @@ def evaluate_classifiers(cfg: ExperimentConfig, run: Path) -> ClassifierAccuracy
     )
     results.to_json(layout.accuracy_json)
     atomic_write_text(layout.accuracy_md, results.markdown())
-    record_time(run, "classifier_evaluate", time.perf_counter() - t0)
     return results
 
 

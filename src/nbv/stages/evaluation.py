@@ -3,7 +3,6 @@ saved start poses, their metrics, figures and the summary the report reads."""
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 from typing import Any
 
@@ -23,7 +22,7 @@ from nbv.results import (
 )
 from nbv.run import EvalFiles, RunLayout
 from nbv.seeding import derived_seed
-from nbv.stages import log, record_time
+from nbv.stages import StageClock, log
 from nbv.stages.agents import agent_config
 
 #: The evaluation protocol (stored with every policy's metrics and the summary; metrics of
@@ -92,12 +91,12 @@ def evaluate_baselines(cfg: ExperimentConfig, run: Path, agent: str) -> None:
     :func:`evaluate_agent` (this agent's and every agent's with the same
     :func:`baselines_key`) then reuses them."""
     name, acfg = evaluation_config(cfg, agent)
-    t0 = time.perf_counter()
-    _, _, rolled_out = _evaluate(
-        cfg, run, agent, name, acfg, [p for p in acfg.eval.policies if p != "agent"]
-    )
-    if rolled_out:  # a call that reused every baseline's episodes adds nothing to the time
-        record_time(run, f"baselines_{name}", time.perf_counter() - t0)
+    with StageClock(run, f"baselines_{name}") as clock:
+        _, _, rolled_out = _evaluate(
+            cfg, run, agent, name, acfg, [p for p in acfg.eval.policies if p != "agent"]
+        )
+        if rolled_out:  # a call that reused every baseline's episodes adds nothing to the time
+            clock.worked()
 
 
 def evaluate_agent(cfg: ExperimentConfig, run: Path, agent: str) -> EvalSummary:
@@ -116,14 +115,16 @@ def evaluate_agent(cfg: ExperimentConfig, run: Path, agent: str) -> EvalSummary:
         raise DataError(
             f"agent {name!r} is not trained in {str(run)!r}: run `nbv agent train --agent {agent} --run {run}` first"
         )
-    t0 = time.perf_counter()
-    results, names, rolled_out = _evaluate(cfg, run, agent, name, acfg, list(acfg.eval.policies))
-    _figures(cfg, layout, name, names, results)
-    summary = _summary(cfg, acfg, name, results)
-    summary.to_json(layout.evaluation(name).summary)
-    _log_evaluation(layout, name, summary)
-    if rolled_out:  # a call that found every policy's episodes done adds nothing to the time
-        record_time(run, f"eval_{name}", time.perf_counter() - t0)
+    with StageClock(run, f"eval_{name}") as clock:
+        results, names, rolled_out = _evaluate(
+            cfg, run, agent, name, acfg, list(acfg.eval.policies)
+        )
+        _figures(cfg, layout, name, names, results)
+        summary = _summary(cfg, acfg, name, results)
+        summary.to_json(layout.evaluation(name).summary)
+        _log_evaluation(layout, name, summary)
+        if rolled_out:  # a call that found every policy's episodes done adds nothing to the time
+            clock.worked()
     return summary
 
 

@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 
 from nbv.config import ExperimentConfig
 from nbv.results import (
     ImageSetManifest,
 )
-from nbv.stages import record_time
+from nbv.stages import StageClock
 
 
 def generate_dataset(cfg: ExperimentConfig, run: Path) -> ImageSetManifest:
@@ -17,7 +16,6 @@ def generate_dataset(cfg: ExperimentConfig, run: Path) -> ImageSetManifest:
 
     from nbv.data.generate import generate_image_sets
 
-    t0 = time.perf_counter()
     bar = tqdm(total=None, desc="image sets (chunks)", unit="chunk", disable=None)
     found: list[int] = []  # the chunks done when the call began (its first progress report)
 
@@ -28,10 +26,11 @@ def generate_dataset(cfg: ExperimentConfig, run: Path) -> ImageSetManifest:
         bar.n = done
         bar.refresh()
 
-    try:
-        manifest = generate_image_sets(cfg, run, progress)
-    finally:
-        bar.close()
-    if found[0] < manifest.chunks:  # a call that found the image sets done adds nothing
-        record_time(run, "dataset", time.perf_counter() - t0)
+    with StageClock(run, "dataset") as clock:
+        try:
+            manifest = generate_image_sets(cfg, run, progress)
+        finally:
+            bar.close()
+        if found[0] < manifest.chunks:  # a call that found the image sets done adds nothing
+            clock.worked()
     return manifest
