@@ -16,7 +16,7 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any
 
-from nbv.io import atomic_write_json
+from nbv.io import atomic_write_json, exclusive
 from nbv.machine import provenance
 from nbv.run import RunLayout, pending_times, read_times
 
@@ -132,9 +132,9 @@ def _read_pending(path: Path) -> dict[str, dict[str, float]]:
     return data if ok else {}
 
 
-def _exclusive(run: Path) -> Any:
-    from nbv.io import exclusive
-
+def _exclusive(run: Path) -> contextlib.AbstractContextManager[None]:
+    """The run's timings lock, held while ``timings.json``, ``wall_time.json`` or their
+    pending files are read and written."""
     return exclusive(RunLayout(run).timings_lock)
 
 
