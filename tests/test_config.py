@@ -384,6 +384,21 @@ def test_deployable_agent_variants():
         agent_config(base, "agent7")
 
 
+def test_finetune_steps_are_the_budget_of_an_agent_that_starts_from_another():
+    from nbv.stages.agents import agent_config
+
+    base = load_config("quick", ["agent.total_steps=300", "agent.finetune_steps=700"])
+    for agent in ("agent5", "agent5-deployable"):
+        assert agent_config(base, agent)[1].agent.total_steps == 700
+    for agent in ("agent4", "agent4-deployable", "agent1"):
+        assert agent_config(base, agent)[1].agent.total_steps == 300
+    # 0 (the default, and what a run folder made before the key means): total_steps for all
+    plain = load_config("quick", ["agent.total_steps=300"])
+    assert agent_config(plain, "agent5-deployable")[1].agent.total_steps == 300
+    with pytest.raises(ConfigError, match="agent.finetune_steps"):
+        load_config("quick", ["agent.finetune_steps=-1"])
+
+
 def test_numeric_entropy_settings_are_accepted():
     cfg = load_config("tiny", ["agent.ent_coef=0.1", "agent.target_entropy=-3"])
     assert (cfg.agent.ent_coef, cfg.agent.target_entropy) == ("0.1", "-3")

@@ -137,6 +137,7 @@ def run_variant(
         *VARIANTS[name],
         f"seed={seed}",
         f"agent.total_steps={steps}",
+        "agent.finetune_steps=0",  # --steps is every variant's budget, agent5's too
         f"eval.episodes_per_object={episodes}",
         "eval.policies=[agent, random, sweep]",
     ]

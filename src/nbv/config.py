@@ -375,6 +375,13 @@ class AgentConfig:
         'from sb3-contrib: pip install -e ".[contrib]")',
     )
     init_from: str = _f("", "start from this agent's best weights (agent5: agent4)")
+    finetune_steps: int = _f(
+        0,
+        "environment steps of an agent that starts from another's weights (init_from: agent5); "
+        "0 = total_steps (total_steps then counts for the agents that start from scratch)",
+        lo=0,
+        hi=1_000_000_000,
+    )
     init_ent_coef: Literal["reset", "keep"] = _f(
         "reset",
         "with init_from, the entropy coefficient: reset = start again at its initial value "
@@ -569,6 +576,7 @@ ADDED_KEYS: dict[str, Any] = {
     "agent.overlap": None,
     "agent.backend": None,
     "agent.algorithm": None,
+    "agent.finetune_steps": None,
     # before it, SB3's agents started the coefficient again and SBX's kept it
     "agent.init_ent_coef": lambda data: (
         "keep" if (data.get("agent") or {}).get("backend") == "sbx" else "reset"

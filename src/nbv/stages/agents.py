@@ -17,7 +17,9 @@ def agent_config(
     cfg: ExperimentConfig, agent: str, observation: str | None = None
 ) -> tuple[str, ExperimentConfig]:
     """The run's config with an agent preset (agent1..agent5) on top, optionally with another
-    observation; returns the agent's folder name (``agent4`` or ``agent4-deployable``)."""
+    observation, and for an agent that starts from another's weights ``agent.finetune_steps``
+    (when set) as its ``agent.total_steps``; returns the agent's folder name (``agent4`` or
+    ``agent4-deployable``)."""
     from nbv.run import overlay
 
     base, _, suffix = agent.partition("-")
@@ -36,6 +38,8 @@ def agent_config(
             init = agent_folder_name(acfg.agent.init_from, observation or "", acfg.env.observation)
             changes.append(f"agent.init_from={init}")
         acfg = with_overrides(acfg, *changes)
+    if acfg.agent.init_from and acfg.agent.finetune_steps:  # agent5's own budget
+        acfg = with_overrides(acfg, f"agent.total_steps={acfg.agent.finetune_steps}")
     return name, acfg
 
 
