@@ -281,7 +281,7 @@ def cmd_reproduce(args: argparse.Namespace) -> None:
     # a run folder keeps its config; a --config given for it must agree (open_run checks)
     run, cfg = _run(args, args.config or (None if stored else "quick"))
     jobs = args.jobs or default_jobs(cfg)
-    md, page = reproduce(cfg, run, jobs)
+    md, page = reproduce(cfg, run, jobs, Path(args.reuse) if args.reuse else None)
     print(f"study finished: {md} and {page}")
 
 
@@ -293,6 +293,7 @@ def cmd_sweep(args: argparse.Namespace) -> None:
     cfg = load_config(args.config or "quick", args.overrides)  # checked before any work
     if len(set(args.seeds)) != len(args.seeds):
         raise ConfigError(f"--seeds: invalid value {args.seeds} (allowed: different seeds)")
+    reuse = Path(args.reuse) if args.reuse else None
     if args.local_sequential:
         if args.address is not None:
             raise ConfigError(
@@ -305,6 +306,7 @@ def cmd_sweep(args: argparse.Namespace) -> None:
             Path(args.runs),
             args.seeds,
             args.jobs or default_jobs(cfg),
+            reuse,
         )
     else:
         if args.jobs:
@@ -316,7 +318,7 @@ def cmd_sweep(args: argparse.Namespace) -> None:
         from nbv.ray_sweep import ray_sweep  # checks that Ray is there and --address first
 
         md, page = ray_sweep(
-            args.config or "quick", args.overrides, Path(args.runs), args.seeds, args.address
+            args.config or "quick", args.overrides, Path(args.runs), args.seeds, args.address, reuse
         )
     print(f"sweep finished: {md} and {page}")
 
@@ -612,6 +614,15 @@ COMMANDS: tuple[Command, ...] = (
                 "each other (default: one per CPU core / classifier.threads); the results do "
                 "not depend on it",
             ),
+            arg(
+                "--reuse",
+                default=None,
+                metavar="RUN",
+                help="take the image sets and classifiers of this run folder when it made them "
+                "with the same seed, scene, dataset and classifier settings (then not made again: "
+                "a study that changes only the env, the agents or the evaluation; their seconds "
+                "and provenance go with them); the folder is only read",
+            ),
         ),
     ),
     Command(
@@ -622,6 +633,14 @@ COMMANDS: tuple[Command, ...] = (
             ConfigArgs(help="tiny | quick | standard | paper | a YAML file (default: quick)"),
             arg("--seeds", nargs="+", type=int, required=True, help="e.g. --seeds 0 1 2"),
             arg("--runs", required=True, help="folder of the seeds' run folders (DIR/seed-K)"),
+            arg(
+                "--reuse",
+                default=None,
+                metavar="DIR",
+                help="another sweep's --runs folder: each seed takes DIR/seed-K's image sets and "
+                "classifiers as `nbv reproduce --reuse` does (a seed DIR lacks is made from the "
+                "start); every source is checked before any work",
+            ),
             arg(
                 "--local-sequential",
                 action="store_true",

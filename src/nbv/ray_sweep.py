@@ -30,7 +30,8 @@ from nbv.config import ExperimentConfig
 from nbv.errors import ConfigError, DataError, NbvError, first_line
 from nbv.run import RunLayout, RunLock, open_run
 from nbv.stages import log
-from nbv.study import Task, ready_tasks, run_task, seed_run, study_tasks
+from nbv.stages.reuse import reuse_parts
+from nbv.study import Task, ready_tasks, reused_seeds, run_task, seed_run, study_tasks
 
 #: how often Ray runs a task again after its worker process died or its node was lost
 RETRIES = 3
@@ -133,12 +134,13 @@ def ray_sweep(
     runs: Path,
     seeds: Sequence[int],
     address: str | None = None,
+    reuse: Path | None = None,
 ) -> tuple[Path, Path]:
     """Every seed's study as Ray tasks on a local Ray sized to this machine (``address`` None)
     or on the cluster at ``address`` (``auto``, ``HOST:PORT`` or ``ray://HOST:PORT``), then the
     across-seed report in ``runs``. Writes ``runs/sweep_tasks.json``: each stage's seed, node,
     host and time. Resumable as every stage is: the same call after a crash finishes the
-    sweep."""
+    sweep. ``reuse``: as :func:`nbv.study.sweep`'s, taken here before any stage is sent."""
     try:
         import ray
     except ImportError:
@@ -151,6 +153,7 @@ def ray_sweep(
 
     if address not in (None, "auto"):
         check_address(address)
+    sources = reused_seeds(config, overrides, seeds, reuse)  # checked before any work
     started_here = not ray.is_initialized()
     if started_here:
         try:
@@ -172,6 +175,9 @@ def ray_sweep(
             locks.append(RunLock(run))
             folders.append(run.resolve())
             cfgs.append(cfg)
+            source = sources[seed]
+            if source is not None:
+                reuse_parts(cfg, run, source)
         records = _run_graph(ray, cfgs, folders)
     finally:
         for lock in locks:

@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from nbv.config import ExperimentConfig
+from nbv.errors import ConfigError
 from nbv.paper import MODEL_LABELS
 from nbv.run import RunLayout, read_times
 from nbv.stages import StageClock, log
@@ -198,14 +199,22 @@ def _stop_workers(pool: Any) -> None:
         process.join(5)
 
 
-def reproduce(cfg: ExperimentConfig, run: Path, jobs: int = 1) -> tuple[Path, Path]:
+def reproduce(
+    cfg: ExperimentConfig, run: Path, jobs: int = 1, reuse: Path | None = None
+) -> tuple[Path, Path]:
     """The whole study in one resumable run folder: image sets -> the three classifiers ->
     the baselines and the classifiers' evaluation -> the agents -> their evaluation -> report
     (:func:`study_tasks`). Each stage resumes
     where it stopped, so the same command after a crash finishes the study. With ``jobs`` > 1
-    the stages that do not depend on each other run at once (:func:`run_tasks`)."""
+    the stages that do not depend on each other run at once (:func:`run_tasks`). ``reuse``:
+    a run folder whose image sets and classifiers, made with the same settings, are taken
+    first (:mod:`nbv.stages.reuse`)."""
     before = read_times(RunLayout(run).timings)
     with StageClock(run, f"reproduce_jobs{jobs}", RunLayout(run).wall_time) as clock:
+        if reuse is not None:
+            from nbv.stages.reuse import reuse_parts
+
+            reuse_parts(cfg, run, reuse)
         log(f"[reproduce] preset {cfg.name}: image sets")
         generate_dataset(cfg, run)
         run_tasks(cfg, run, study_tasks(cfg), jobs)
@@ -228,20 +237,49 @@ def seed_run(runs: Path, seed: int) -> Path:
     return runs / f"seed-{seed}"
 
 
+def reused_seeds(
+    config: str, overrides: Sequence[str], seeds: Sequence[int], reuse: Path | None
+) -> dict[int, Path | None]:
+    """Each seed's run folder in the sweep folder ``reuse`` (``nbv sweep --reuse``; None: a
+    seed it lacks is made from the start), each checked before any work
+    (:func:`nbv.stages.reuse.check_reusable`)."""
+    from nbv.config import load_config
+    from nbv.stages.reuse import check_reusable
+
+    if reuse is None:
+        return dict.fromkeys(seeds)
+    if not Path(reuse).is_dir():
+        raise ConfigError(
+            f"--reuse {str(reuse)!r}: not a folder (allowed: a sweep's --runs folder)"
+        )
+    sources: dict[int, Path | None] = {}
+    for seed in seeds:
+        source = seed_run(Path(reuse), seed)
+        if source.is_dir():
+            check_reusable(load_config(config, [*overrides, f"seed={seed}"]), source)
+        else:
+            log(f"[sweep] seed {seed}: {source} does not exist; nothing to reuse for it")
+        sources[seed] = source if source.is_dir() else None
+    return sources
+
+
 def sweep(
     config: str,
     overrides: Sequence[str],
     runs: Path,
     seeds: Sequence[int],
     jobs: int = 1,
+    reuse: Path | None = None,
 ) -> tuple[Path, Path]:
     """The study (:func:`reproduce`) for each seed, one after another, each in its own run
     folder ``runs/seed-K`` (a normal run: every command understands it, and it resumes), then
     the across-seed report in ``runs/``. A seed's run is exactly ``nbv reproduce --config CONFIG
-    --set ... --set seed=K``."""
+    --set ... --set seed=K`` (with ``reuse``, ``--reuse REUSE/seed-K`` where that folder
+    exists: :func:`reused_seeds`)."""
     from nbv.evaluate.report import write_sweep_report
     from nbv.run import RunLock, open_run
 
+    sources = reused_seeds(config, overrides, seeds, reuse)
     folders = []
     for k, seed in enumerate(seeds):
         # a folder made before must hold the same study (open_run refuses another config)
@@ -249,7 +287,7 @@ def sweep(
         log(f"[sweep] seed {seed} ({k + 1} of {len(seeds)}) -> {run}")
         lock = RunLock(run)
         try:
-            reproduce(cfg, run, jobs)
+            reproduce(cfg, run, jobs, sources[seed])
         finally:
             lock.release()
         folders.append(run)

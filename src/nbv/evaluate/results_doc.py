@@ -194,14 +194,21 @@ def _as_now(cfg: ExperimentConfig) -> str:
     return "yes" if diff is None else f"no ({diff})"
 
 
+def _short(folder: str) -> str:
+    """A run folder's last two names (``standard-sweep/seed-2``)."""
+    return "/".join(Path(folder).parts[-2:])
+
+
 def _made_by(d: RunDigest) -> tuple[str, str, str]:
-    """(commits, machines, dates) of a run's stages from its ``provenance.json``."""
+    """(commits, machines, dates) of a run's stages from its ``provenance.json``; a stage
+    taken from another run folder (``--reuse``) is named with that folder."""
     made = d.provenance
     if not made:
         return "not recorded (made before provenance.json)", "-", "-"
     commits = sorted(
         {
             f"{(m.get('commit') or 'no git')[:10]}{' (modified)' if m.get('dirty') else ''}"
+            + (f" (reused from `{_short(m['reused_from'])}`)" if m.get("reused_from") else "")
             for m in made.values()
         }
     )
