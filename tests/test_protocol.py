@@ -157,14 +157,26 @@ def test_a_step_after_a_check_solves_only_what_was_not_checked(fake_classifier, 
         np.testing.assert_allclose(info["probabilities"], seen.probabilities, atol=1e-6)
     finally:
         env.close()
-    # unreachable: closest moves every step, so nothing is refused and every check says yes
-    env = _env(fake_classifier, "scene.mode=robot", "env.unreachable=closest")
-    try:
-        env.reset(seed=1)
-        rng = np.random.default_rng(6)
-        assert all(env.check_reachable(rng.uniform(-1, 1, 7)) for _ in range(8))
-    finally:
-        env.close()
+    # unreachable: closest moves every step (nothing is refused), but a check says what it says
+    # with refuse: whether the arm reaches the pose itself, so the IK-checked baselines command
+    # the same poses in both envs
+    answers = {}
+    for mode in ("refuse", "closest"):
+        env = _env(fake_classifier, "scene.mode=robot", f"env.unreachable={mode}")
+        try:
+            env.reset(seed=1)
+            rng = np.random.default_rng(6)
+            actions = [rng.uniform(-1, 1, 7) for _ in range(8)]
+            answers[mode] = [env.check_reachable(a) for a in actions]
+            if mode == "closest":
+                turned_down = actions[answers[mode].index(False)]
+                assert not env.check_reachable(turned_down)  # asked again: remembered
+                info = env.step(turned_down)[4]
+                assert not info["reachable"] and not info["refused"]  # it moved, to the closest
+        finally:
+            env.close()
+    assert answers["closest"] == answers["refuse"]
+    assert True in answers["refuse"] and False in answers["refuse"]
 
 
 def test_choose_tour_by_hand():

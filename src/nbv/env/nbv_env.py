@@ -352,9 +352,11 @@ class NextBestViewEnv(gym.Env):
         the current joints, ``env.step_ik_restarts``), then the arm is put back. No render, no
         classifier, no label: what a real arm's controller checks before it moves. A ``step``
         with the same action right after executes that solution (no second solve). Counted in
-        ``info["ik_checks"]``. In objects mode every pose is reachable (nothing is counted);
-        with ``env.unreachable: closest`` every step moves (to the closest pose), so this is
-        always True there, as no step is refused."""
+        ``info["ik_checks"]``. In objects mode every pose is reachable (nothing is counted).
+        With ``env.unreachable: closest`` a step to a pose the check turns down still moves
+        (to the closest pose the IK found), but the check says the same as with ``refuse``:
+        whether the arm reaches the pose itself, so a baseline that commands only checked
+        poses commands the same poses in both envs."""
         if self._view is None or self._pending:
             raise RuntimeError("check_reachable() needs reset() first and no step half done")
         a, _ = self._check_action(action)
@@ -362,7 +364,7 @@ class NextBestViewEnv(gym.Env):
             return True
         key = a.tobytes()
         if key in self._checked:
-            return self._moved(self._checked[key][0])
+            return self._checked[key][0].reachable
         self._ik_checks += 1
         before = self.scene.state()
         try:
@@ -371,7 +373,7 @@ class NextBestViewEnv(gym.Env):
         finally:
             self.scene.restore(before)
         self._checked[key] = (result, after)
-        return self._moved(result)
+        return result.reachable
 
     def _classified(self, probs: np.ndarray | None) -> None:
         """Take the classifier's probabilities for the view just rendered (None: no new image).
