@@ -60,7 +60,8 @@ def test_a_run_takes_the_parts_made_with_its_settings_and_nothing_else(
 def test_classifiers_of_another_recipe_are_not_taken(tiny_run: Path, tmp_path: Path, capsys):
     run, cfg = open_run(tmp_path / "new", "tiny", ["classifier.lr=0.002"])
     assert reuse_parts(cfg, run, tiny_run) == ["images"]
-    assert "classifiers of" in capsys.readouterr().out  # said, with the key
+    said = capsys.readouterr().out
+    assert "classifiers of" in said and "classifier.lr" in said  # said, with the key
     assert not RunLayout(run).classifiers.exists()
     # classifiers are taken only on the image sets they were trained on
     run2, cfg2 = open_run(tmp_path / "own-images", "tiny")
@@ -85,7 +86,9 @@ def test_a_source_that_cannot_be_reused_is_a_clear_error(tiny_run: Path, tmp_pat
     assert not RunLayout(other).images.exists()
 
 
-def test_sweep_checks_every_source_before_any_work(tiny_run: Path, tmp_path: Path, capsys):
+def test_sweep_checks_every_source_before_any_work(tmp_path: Path, capsys, monkeypatch):
+    import nbv.study
+
     reuse = tmp_path / "old-sweep"
     open_run(reuse / "seed-1", "tiny", ["seed=1", "dataset.poses=17"])  # made otherwise
     runs = tmp_path / "sweep"
@@ -96,6 +99,68 @@ def test_sweep_checks_every_source_before_any_work(tiny_run: Path, tmp_path: Pat
                  str(tmp_path / "nothing"), "--local-sequential"])  # fmt: skip
     assert code == 2
     assert "--reuse" in capsys.readouterr().err and not runs.exists()
+    # a run folder where a sweep's folder belongs, or the sweep's own folder: refused
+    with pytest.raises(ConfigError, match="a run folder, not a sweep's folder"):
+        sweep("tiny", [], runs, [1], reuse=reuse / "seed-1")
+    with pytest.raises(ConfigError, match="this sweep's own --runs folder"):
+        sweep("tiny", [], reuse, [0], reuse=reuse)
+    # each seed's study is handed its own source (none where the folder has no seed-K)
+    open_run(reuse / "seed-0", "tiny")
+    handed = {}
+    monkeypatch.setattr(
+        nbv.study, "reproduce", lambda cfg, run, jobs, src: handed.update({cfg.seed: src})
+    )
+    monkeypatch.setattr(
+        "nbv.evaluate.report.write_sweep_report", lambda runs, folders: (runs, runs)
+    )
+    sweep("tiny", [], runs, [0, 2], reuse=reuse)
+    assert handed == {0: reuse / "seed-0", 2: None}
+
+
+def test_a_copy_cut_short_leaves_no_half_part_and_the_next_call_takes_it(
+    tiny_run: Path, tmp_path: Path, monkeypatch
+):
+    import shutil
+
+    import nbv.stages.reuse
+
+    real = shutil.copytree
+
+    calls = []
+
+    def full_disk(src, dst, *args, **kw):  # type: ignore[no-untyped-def]
+        calls.append(dst)
+        real(src, dst, *args, **kw)  # (shutil's own recursion comes here too)
+        if dst == calls[0]:  # the part's whole tree is written, then the disk is full
+            raise OSError(28, "No space left on device")
+
+    run, cfg = open_run(tmp_path / "new", "tiny", ["env.unreachable=closest"])
+    monkeypatch.setattr(nbv.stages.reuse.shutil, "copytree", full_disk)
+    with pytest.raises(OSError):
+        reuse_parts(cfg, run, tiny_run)
+    assert not RunLayout(run).images.exists() and not list(run.glob(".reuse-*"))
+    monkeypatch.setattr(nbv.stages.reuse.shutil, "copytree", real)
+    assert reuse_parts(cfg, run, tiny_run) == ["images", "classifiers"]
+    times = json.loads(RunLayout(tiny_run).timings.read_text())
+    assert json.loads(RunLayout(run).timings.read_text())["dataset"] == times["dataset"]
+    # every part here: the same call needs no source any more (it may have been deleted)
+    assert reuse_parts(cfg, run, tmp_path / "gone") == []
+
+
+def test_a_source_in_use_by_another_nbv_process_is_refused(tiny_run: Path, tmp_path: Path):
+    from nbv.run import RunLock
+
+    from conftest import tiny_copy
+
+    source, _ = tiny_copy(tiny_run, tmp_path / "source")
+    run, cfg = open_run(tmp_path / "new", "tiny", ["env.unreachable=closest"])
+    lock = RunLock(source)
+    try:
+        with pytest.raises(ConfigError, match="in use by another nbv process"):
+            reuse_parts(cfg, run, source)
+    finally:
+        lock.release()
+    assert reuse_parts(cfg, run, source) == ["images", "classifiers"]
 
 
 def test_the_results_document_names_where_a_reused_part_was_made(tiny_run: Path, tmp_path: Path):

@@ -153,7 +153,7 @@ def ray_sweep(
 
     if address not in (None, "auto"):
         check_address(address)
-    sources = reused_seeds(config, overrides, seeds, reuse)  # checked before any work
+    sources = reused_seeds(config, overrides, runs, seeds, reuse)  # checked before any work
     started_here = not ray.is_initialized()
     if started_here:
         try:

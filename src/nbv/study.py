@@ -238,28 +238,51 @@ def seed_run(runs: Path, seed: int) -> Path:
 
 
 def reused_seeds(
-    config: str, overrides: Sequence[str], seeds: Sequence[int], reuse: Path | None
+    config: str,
+    overrides: Sequence[str],
+    runs: Path,
+    seeds: Sequence[int],
+    reuse: Path | None,
 ) -> dict[int, Path | None]:
     """Each seed's run folder in the sweep folder ``reuse`` (``nbv sweep --reuse``; None: a
-    seed it lacks is made from the start), each checked before any work
+    seed it lacks is made from the start, and a seed whose folder in ``runs`` has every part
+    already needs none), each checked before any work
     (:func:`nbv.stages.reuse.check_reusable`)."""
     from nbv.config import load_config
-    from nbv.stages.reuse import check_reusable
+    from nbv.stages.reuse import MADE_FROM, check_reusable
 
     if reuse is None:
         return dict.fromkeys(seeds)
-    if not Path(reuse).is_dir():
+    reuse = Path(reuse)
+
+    def complete(seed: int) -> bool:
+        layout = RunLayout(seed_run(runs, seed))
+        return all(getattr(layout, part).exists() for part in MADE_FROM)
+
+    wanted = [seed for seed in seeds if not complete(seed)]
+    sources: dict[int, Path | None] = dict.fromkeys(seeds)
+    if not wanted:
+        return sources  # a resumed sweep that took every part already
+    if reuse.exists() and reuse.resolve() == Path(runs).resolve():
+        raise ConfigError(f"--reuse {str(reuse)!r}: is this sweep's own --runs folder")
+    if RunLayout(reuse).config.exists():
         raise ConfigError(
-            f"--reuse {str(reuse)!r}: not a folder (allowed: a sweep's --runs folder)"
+            f"--reuse {str(reuse)!r}: a run folder, not a sweep's folder of seed-K run folders "
+            "(for one run: nbv reproduce --reuse)"
         )
-    sources: dict[int, Path | None] = {}
-    for seed in seeds:
-        source = seed_run(Path(reuse), seed)
-        if source.is_dir():
-            check_reusable(load_config(config, [*overrides, f"seed={seed}"]), source)
+    found = [seed for seed in wanted if seed_run(reuse, seed).is_dir()]
+    if not found:
+        raise ConfigError(
+            f"--reuse {str(reuse)!r}: holds none of the seeds' folders "
+            f"({', '.join(seed_run(reuse, s).name for s in wanted)}); allowed: a sweep's "
+            "--runs folder"
+        )
+    for seed in wanted:
+        if seed in found:
+            check_reusable(load_config(config, [*overrides, f"seed={seed}"]), seed_run(reuse, seed))
+            sources[seed] = seed_run(reuse, seed)
         else:
-            log(f"[sweep] seed {seed}: {source} does not exist; nothing to reuse for it")
-        sources[seed] = source if source.is_dir() else None
+            log(f"[sweep] seed {seed}: {seed_run(reuse, seed)} does not exist; nothing to reuse")
     return sources
 
 
@@ -279,7 +302,7 @@ def sweep(
     from nbv.evaluate.report import write_sweep_report
     from nbv.run import RunLock, open_run
 
-    sources = reused_seeds(config, overrides, seeds, reuse)
+    sources = reused_seeds(config, overrides, runs, seeds, reuse)
     folders = []
     for k, seed in enumerate(seeds):
         # a folder made before must hold the same study (open_run refuses another config)

@@ -207,8 +207,16 @@ def _made_by(d: RunDigest) -> tuple[str, str, str]:
         return "not recorded (made before provenance.json)", "-", "-"
     commits = sorted(
         {
-            f"{(m.get('commit') or 'no git')[:10]}{' (modified)' if m.get('dirty') else ''}"
-            + (f" (reused from `{_short(m['reused_from'])}`)" if m.get("reused_from") else "")
+            (
+                "not recorded"
+                if "commit" not in m
+                else f"{(m['commit'] or 'no git')[:10]}{' (modified)' if m.get('dirty') else ''}"
+            )
+            + (
+                f" (reused from `{_short(m['reused_from'])}`)"
+                if isinstance(m.get("reused_from"), str)
+                else ""
+            )
             for m in made.values()
         }
     )
@@ -217,9 +225,10 @@ def _made_by(d: RunDigest) -> tuple[str, str, str]:
             f"{m.get('processor')}, {m.get('cpu_cores')} cores"
             + (f", {m['cuda']}" if m.get("cuda") else "")
             for m in made.values()
+            if "processor" in m  # a reused part made before provenance.json has none
         }
-    )
-    dates = sorted(str(m.get("date", "?"))[:10] for m in made.values())
+    ) or ["-"]
+    dates = sorted(str(m["date"])[:10] for m in made.values() if "date" in m) or ["-"]
     when = dates[0] if dates[0] == dates[-1] else f"{dates[0]} .. {dates[-1]}"
     return ", ".join(commits), "; ".join(machines), when
 

@@ -3,12 +3,17 @@
 (the env, the agents, the evaluation) does not make them again.
 
 What each part depends on is its config's sections (:data:`MADE_FROM`): the image sets on the
-seed, the scene and the dataset settings, the classifiers on those and the classifier recipe.
-A part is taken only when the source's stored config agrees on all of them, so it is what this
-run would make itself (the stages are deterministic: ``tests/test_resume.py``,
-``tests/test_pipeline.py``); a part the source had not finished is taken as it is and resumed
-here, as after a crash. A part this run has already is never replaced, so calling again (after
-a crash, or on a finished run) changes nothing. The source is only read.
+seed, the scene and the dataset settings, the classifiers on those and the classifier recipe
+(execution settings such as ``dataset.workers`` and ``classifier.threads`` included: nothing
+shows that they cannot change a result). A part is taken only when the source's stored config
+agrees on all of them, so it is what this run would make itself with the same code on the same
+kind of machine (the stages are deterministic: ``tests/test_resume.py``,
+``tests/test_pipeline.py``; ``provenance.json`` says which commit and machine made the part,
+and the log says when that commit is not this one). A part the source had not finished is
+taken as it is and resumed here, as after a crash (a stage resumed here is then recorded as
+made here). A part this run has already is never replaced, so calling again (after a crash,
+or on a finished run) changes nothing, and needs no source once every part is here. The
+source is only read, and is refused while another nbv process holds it.
 
 Each taken part keeps what its source recorded: its seconds in ``timings.json`` (so that a
 study's sum of stages is still what making it cost) and its ``provenance.json`` entries (the
@@ -25,7 +30,7 @@ from typing import Any
 from nbv.config import ExperimentConfig, to_dict
 from nbv.errors import ConfigError
 from nbv.io import atomic_write_json
-from nbv.run import RunLayout, first_difference, read_times
+from nbv.run import LOCK_FILE, RunLayout, first_difference, read_times
 from nbv.stages import _exclusive, _provenance, log
 
 #: each part of a run folder that can be taken: the config sections it is made from, and the
@@ -66,13 +71,18 @@ def check_reusable(cfg: ExperimentConfig, source: Path) -> ExperimentConfig:
 def reuse_parts(cfg: ExperimentConfig, run: Path, source: Path) -> list[str]:
     """Take into ``run`` (whose config is ``cfg``) the parts of ``source`` made with the same
     settings that ``run`` lacks; returns the parts taken. Raises :class:`ConfigError` as
-    :func:`check_reusable` does, and when the source is ``run`` itself."""
+    :func:`check_reusable` does, when the source is ``run`` itself, or when another nbv
+    process holds the source."""
+    dst = RunLayout(run)
+    if all(getattr(dst, part).exists() for part in MADE_FROM):
+        return []  # nothing left to take: the source is not needed (it may be gone)
     source = Path(source)
     if source.resolve() == Path(run).resolve():
         raise ConfigError(f"--reuse {str(source)!r}: is this run's own folder")
     made = check_reusable(cfg, source)
+    _check_not_in_use(source)
     ours, theirs = to_dict(cfg), to_dict(made)
-    src, dst = RunLayout(source), RunLayout(run)
+    src = RunLayout(source)
     taken = []
     for part, (sections, _) in MADE_FROM.items():
         have = getattr(src, part)
@@ -84,11 +94,45 @@ def reuse_parts(cfg: ExperimentConfig, run: Path, source: Path) -> list[str]:
         if diff:
             log(f"[reuse] {part} of {source} not taken: made with another config ({diff})")
             continue
+        _carry_records(source, run, part)  # first: a crash before the copy ends leaves them
         _copy_tree(have, getattr(dst, part))
-        _carry_records(source, run, part)
         taken.append(part)
-        log(f"[reuse] {part} taken from {source}")
+        log(f"[reuse] {part} taken from {source}{_other_commit(source, part)}")
     return taken
+
+
+def _check_not_in_use(source: Path) -> None:
+    """Refuse a source that an nbv process is writing (its ``RunLock`` held), without writing
+    to it: a copy taken then could mix files of two epochs."""
+    import fcntl
+
+    lock = source / LOCK_FILE
+    if not lock.exists():
+        return
+    with lock.open("r") as fh:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = fh.read().strip() or "unknown"
+            raise ConfigError(
+                f"--reuse {str(source)!r}: in use by another nbv process ({holder}); wait for "
+                "it to finish"
+            ) from None
+        fcntl.flock(fh, fcntl.LOCK_UN)
+
+
+def _other_commit(source: Path, part: str) -> str:
+    """' (made at commit X; this is Y)' when the source's part was made by another commit."""
+    from nbv.machine import provenance
+
+    made = {
+        str(m.get("commit"))
+        for s, m in _provenance(RunLayout(source)).items()
+        if s in MADE_FROM[part][1] and isinstance(m, dict) and m.get("commit")
+    }
+    now = str(provenance().get("commit"))
+    others = sorted(c[:10] for c in made if c != now)
+    return f" (made at commit {', '.join(others)}; this is {now[:10]})" if others else ""
 
 
 def _difference(ours: dict[str, Any], theirs: dict[str, Any], sections: tuple[str, ...]) -> str:
@@ -107,12 +151,17 @@ def _images_from(layout: RunLayout, source: Path) -> bool:
 
 def _copy_tree(src: Path, dst: Path) -> None:
     """``src`` copied to ``dst`` all or nothing: into a temporary folder beside it, then
-    renamed (a crash leaves no half part, only a ``.reuse-*`` folder the next call replaces)."""
+    renamed; a failed copy (a full disk) removes what it wrote, and a crash leaves only a
+    ``.reuse-*`` folder that the next call with ``--reuse`` replaces."""
     tmp = dst.with_name(f".reuse-{dst.name}")
     if tmp.exists():
         shutil.rmtree(tmp)
-    shutil.copytree(src, tmp)
-    os.replace(tmp, dst)
+    try:
+        shutil.copytree(src, tmp)
+        os.replace(tmp, dst)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
 
 
 def _carry_records(source: Path, run: Path, part: str) -> None:
