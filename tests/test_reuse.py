@@ -9,9 +9,10 @@ from pathlib import Path
 
 import pytest
 
+from conftest import tiny_copy
 from nbv.cli import main
 from nbv.errors import ConfigError
-from nbv.run import RunLayout, open_run
+from nbv.run import RunLayout, RunLock, open_run
 from nbv.stages.classifiers import train_model
 from nbv.stages.reuse import MADE_FROM, reuse_parts
 from nbv.study import sweep
@@ -148,10 +149,6 @@ def test_a_copy_cut_short_leaves_no_half_part_and_the_next_call_takes_it(
 
 
 def test_a_source_in_use_by_another_nbv_process_is_refused(tiny_run: Path, tmp_path: Path):
-    from nbv.run import RunLock
-
-    from conftest import tiny_copy
-
     source, _ = tiny_copy(tiny_run, tmp_path / "source")
     run, cfg = open_run(tmp_path / "new", "tiny", ["env.unreachable=closest"])
     lock = RunLock(source)
