@@ -167,3 +167,23 @@ def test_the_results_document_names_where_a_reused_part_was_made(tiny_run: Path,
     assert main(["results", "--runs", str(run), "--out", str(out)]) == 0
     row = next(line for line in out.read_text().splitlines() if line.startswith("| 0 | `"))
     assert f"(reused from `{tiny_run.parent.name}/{tiny_run.name}`)" in row
+
+
+@pytest.mark.slow
+def test_a_study_that_reuses_is_the_study_made_without(tiny_run: Path, tmp_path: Path):
+    import shutil
+
+    from test_pipeline import _study_results
+
+    made = shutil.copytree(tiny_run, tmp_path / "made")  # image sets, M(S_objects)
+    assert main(["reproduce", "--run", str(made), "--jobs", "2"]) == 0
+    taken = tmp_path / "taken"
+    args = ["reproduce", "--preset", "tiny", "--run", str(taken), "--jobs", "2"]
+    assert main([*args, "--reuse", str(made)]) == 0
+    one, two = _study_results(made), _study_results(taken)
+    assert len(one) > 6 and one.keys() == two.keys()
+    for key in one:
+        assert one[key] == two[key], key
+    record = json.loads(RunLayout(taken).provenance.read_text())
+    assert record["classifier_robot_pre"]["reused_from"] == str(made.resolve())
+    assert "reused_from" not in record["agent_agent4"]  # trained here
