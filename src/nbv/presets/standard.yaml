@@ -9,10 +9,10 @@
 # fused decision's validation C_diff (agent.select_by: auto): with the paper's per-view reward
 # the deployable robot-mode agent did not beat random views (the 2026-12-19 studies: git show
 # 0fe9f6c:docs/RESULTS.md, "Agents that learn"). `--set env.reward=cdiff` gives the paper's reward at this scale.
-# A robot-mode step commands only poses the arm reaches: the arm goes to the closest pose its
-# IK finds (env.unreachable: closest; objects mode has no arm), chosen on validation by the
-# search named before it ran (docs/SEARCH.md, "The standard preset as the headline runs it");
-# `--set env.unreachable=refuse` gives the paper's refusals.
+# A robot-mode step to a pose the arm cannot reach takes it to the closest pose its IK finds
+# instead of being refused (env.unreachable: closest; objects mode has no arm), chosen on
+# validation by the search named before it ran (docs/SEARCH.md, "The standard preset as the
+# headline runs it"); `--set env.unreachable=refuse` gives the paper's refusals.
 name: standard
 scene:
   camera:
