@@ -281,7 +281,7 @@ def cmd_reproduce(args: argparse.Namespace) -> None:
     # a run folder keeps its config; a --config given for it must agree (open_run checks)
     run, cfg = _run(args, args.config or (None if stored else "quick"))
     jobs = args.jobs or default_jobs(cfg)
-    md, page = reproduce(cfg, run, jobs, Path(args.reuse) if args.reuse else None)
+    md, page = reproduce(cfg, run, jobs, args.reuse)
     print(f"study finished: {md} and {page}")
 
 
@@ -293,7 +293,6 @@ def cmd_sweep(args: argparse.Namespace) -> None:
     cfg = load_config(args.config or "quick", args.overrides)  # checked before any work
     if len(set(args.seeds)) != len(args.seeds):
         raise ConfigError(f"--seeds: invalid value {args.seeds} (allowed: different seeds)")
-    reuse = Path(args.reuse) if args.reuse else None
     if args.local_sequential:
         if args.address is not None:
             raise ConfigError(
@@ -306,7 +305,7 @@ def cmd_sweep(args: argparse.Namespace) -> None:
             Path(args.runs),
             args.seeds,
             args.jobs or default_jobs(cfg),
-            reuse,
+            args.reuse,
         )
     else:
         if args.jobs:
@@ -318,7 +317,12 @@ def cmd_sweep(args: argparse.Namespace) -> None:
         from nbv.ray_sweep import ray_sweep  # checks that Ray is there and --address first
 
         md, page = ray_sweep(
-            args.config or "quick", args.overrides, Path(args.runs), args.seeds, args.address, reuse
+            args.config or "quick",
+            args.overrides,
+            Path(args.runs),
+            args.seeds,
+            args.address,
+            args.reuse,
         )
     print(f"sweep finished: {md} and {page}")
 
@@ -616,6 +620,7 @@ COMMANDS: tuple[Command, ...] = (
             ),
             arg(
                 "--reuse",
+                type=Path,
                 default=None,
                 metavar="RUN",
                 help="take the image sets and classifiers of this run folder when it made them "
@@ -635,6 +640,7 @@ COMMANDS: tuple[Command, ...] = (
             arg("--runs", required=True, help="folder of the seeds' run folders (DIR/seed-K)"),
             arg(
                 "--reuse",
+                type=Path,
                 default=None,
                 metavar="DIR",
                 help="another sweep's --runs folder: each seed takes DIR/seed-K's image sets and "

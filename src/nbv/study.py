@@ -249,17 +249,12 @@ def reused_seeds(
     already needs none), each checked before any work
     (:func:`nbv.stages.reuse.check_reusable`)."""
     from nbv.config import load_config
-    from nbv.stages.reuse import MADE_FROM, check_reusable
+    from nbv.stages.reuse import check_reusable, has_every_part
 
     if reuse is None:
         return dict.fromkeys(seeds)
     reuse = Path(reuse)
-
-    def complete(seed: int) -> bool:
-        layout = RunLayout(seed_run(runs, seed))
-        return all(getattr(layout, part).exists() for part in MADE_FROM)
-
-    wanted = [seed for seed in seeds if not complete(seed)]
+    wanted = [seed for seed in seeds if not has_every_part(seed_run(runs, seed))]
     sources: dict[int, Path | None] = dict.fromkeys(seeds)
     if not wanted:
         return sources  # a resumed sweep that took every part already

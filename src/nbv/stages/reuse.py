@@ -68,13 +68,19 @@ def check_reusable(cfg: ExperimentConfig, source: Path) -> ExperimentConfig:
     return made
 
 
+def has_every_part(run: Path) -> bool:
+    """Whether ``run`` has every part that ``--reuse`` takes (then it needs no source)."""
+    layout = RunLayout(run)
+    return all(getattr(layout, part).exists() for part in MADE_FROM)
+
+
 def reuse_parts(cfg: ExperimentConfig, run: Path, source: Path) -> list[str]:
     """Take into ``run`` (whose config is ``cfg``) the parts of ``source`` made with the same
     settings that ``run`` lacks; returns the parts taken. Raises :class:`ConfigError` as
     :func:`check_reusable` does, when the source is ``run`` itself, or when another nbv
     process holds the source."""
     dst = RunLayout(run)
-    if all(getattr(dst, part).exists() for part in MADE_FROM):
+    if has_every_part(run):
         return []  # nothing left to take: the source is not needed (it may be gone)
     source = Path(source)
     if source.resolve() == Path(run).resolve():
